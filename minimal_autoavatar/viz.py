@@ -1,0 +1,160 @@
+"""Figures that render everywhere: JupyterLab, a headless kernel, CI.
+
+:func:`setup` picks, once per process, how pyvista shows 3D scenes:
+
+* an interactive ``trame`` widget inside JupyterLab when the lab extras are
+  installed and a display is not required (the normal case for a learner);
+* static PNG images rendered off screen otherwise (CI, nbval, a kernel started by
+  ``jupyter nbconvert``, a machine without the lab extras). VTK 9.4+ wheels render
+  off screen through EGL, so no X server is needed.
+
+matplotlib falls back to Agg when there is no display.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+
+_BACKEND: str | None = None
+
+
+def _in_notebook() -> bool:
+    shell = sys.modules.get("IPython")
+    if shell is None:
+        return False
+    ip = shell.get_ipython()
+    return ip is not None and type(ip).__name__ == "ZMQInteractiveShell"
+
+
+def _headless() -> bool:
+    return not os.environ.get("DISPLAY") and sys.platform.startswith("linux")
+
+
+def choose_backend() -> str:
+    """The pyvista backend this process should use: ``"trame"`` or ``"static"``.
+
+    ``AUTOAVATAR_PYVISTA_BACKEND`` overrides the choice; CI and fast mode are static so
+    that nbval sees the same output every run.
+    """
+    forced = os.environ.get("AUTOAVATAR_PYVISTA_BACKEND")
+    if forced:
+        if forced not in ("trame", "static"):
+            raise ValueError(
+                f"AUTOAVATAR_PYVISTA_BACKEND={forced!r}: use 'trame' (interactive) or 'static'."
+            )
+        return forced
+    from .settings import fast_mode
+
+    if os.environ.get("CI") or fast_mode() or not _in_notebook():
+        return "static"
+    if importlib.util.find_spec("trame") is None or importlib.util.find_spec("trame_vtk") is None:
+        return "static"
+    return "trame"
+
+
+def setup() -> str:
+    """Configure pyvista and matplotlib for this process; returns the pyvista backend."""
+    global _BACKEND
+    if _BACKEND is not None:
+        return _BACKEND
+    if _headless():
+        # Without an X server VTK would first try X and warn; EGL renders directly.
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+        import matplotlib
+
+        if not _in_notebook():
+            matplotlib.use("Agg")
+    import pyvista as pv
+
+    backend = choose_backend()
+    pv.OFF_SCREEN = backend == "static"
+    if _in_notebook():
+        pv.set_jupyter_backend(backend)
+    pv.global_theme.window_size = [640, 480]
+    pv.global_theme.font.size = 12
+    _BACKEND = backend
+    return backend
+
+
+def plotter(**kwargs):
+    """A ``pyvista.Plotter`` set up for this context (off screen when static)."""
+    import pyvista as pv
+
+    backend = setup()
+    kwargs.setdefault("off_screen", backend == "static")
+    return pv.Plotter(**kwargs)
+
+
+def polydata(verts, faces):
+    """A ``pyvista.PolyData`` from (V, 3) vertices and (F, 3) triangles (numpy or torch)."""
+    import numpy as np
+    import pyvista as pv
+
+    v = np.asarray(verts.detach().cpu() if hasattr(verts, "detach") else verts, dtype=np.float32)
+    f = np.asarray(faces.cpu() if hasattr(faces, "cpu") else faces, dtype=np.int64)
+    return pv.PolyData(v, np.hstack([np.full((len(f), 1), 3), f]).ravel())
+
+
+def animate(
+    sequences,
+    faces,
+    path,
+    fps: float = 20.0,
+    scalars=None,
+    clim=None,
+    cmap: str = "coolwarm",
+    titles=None,
+    window_size=(480, 480),
+    stride: int = 1,
+):
+    """Write a GIF (or MP4, by the suffix) of one or more mesh sequences side by side.
+
+    sequences: list of (N, V, 3) vertex arrays (or one array), metres, same topology.
+    faces: (F, 3) triangles, or a list of them (one per sequence).
+    scalars: optional list of (N, V) per-vertex values to colour by, with ``clim``.
+    stride: keep every ``stride``-th frame (a 60 fps sequence at stride 3 plays at 20 fps).
+    Returns the path. Renders off screen, so it works headless.
+    """
+    import imageio.v2 as imageio
+    import numpy as np
+    import pyvista as pv
+    from tqdm.auto import tqdm
+
+    setup()
+    if not isinstance(sequences, list | tuple):
+        sequences = [sequences]
+    faces_list = faces if isinstance(faces, list | tuple) else [faces] * len(sequences)
+    n = min(len(s) for s in sequences)
+    k = len(sequences)
+    pl = pv.Plotter(off_screen=True, shape=(1, k), window_size=(window_size[0] * k, window_size[1]))
+    meshes = []
+    for i, (seq, fc) in enumerate(zip(sequences, faces_list, strict=True)):
+        pl.subplot(0, i)
+        mesh = polydata(seq[0], fc)
+        kw = dict(color="#d9b38c", smooth_shading=True)
+        if scalars is not None and scalars[i] is not None:
+            mesh.point_data["s"] = np.asarray(scalars[i][0])
+            kw = dict(
+                scalars="s", clim=clim, cmap=cmap, smooth_shading=True, show_scalar_bar=i == 0
+            )
+        pl.add_mesh(mesh, **kw)
+        if titles:
+            pl.add_text(titles[i], font_size=10)
+        pl.camera_position = "xy"
+        pl.camera.zoom(1.3)
+        meshes.append(mesh)
+    pl.link_views()
+    path = str(path)
+    writer = imageio.get_writer(path, fps=fps, **({"loop": 0} if path.endswith(".gif") else {}))
+    for t in tqdm(range(0, n, stride), desc="rendering", leave=False):
+        for i, mesh in enumerate(meshes):
+            mesh.points = np.asarray(sequences[i][t], dtype=np.float32)
+            if scalars is not None and scalars[i] is not None:
+                mesh.point_data["s"] = np.asarray(scalars[i][t])
+        pl.render()
+        writer.append_data(pl.screenshot(return_img=True))
+    writer.close()
+    pl.close()
+    return path

@@ -1,0 +1,92 @@
+"""The repository's own rules: dependency lists in sync, notebooks without outputs,
+fast mode read in one place, CI running the README's command."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+import nbformat
+
+ROOT = Path(__file__).resolve().parent.parent
+# pip name -> conda-forge name, where they differ
+CONDA_NAME = {"torch": "pytorch"}
+
+
+def _split(req: str) -> tuple[str, str]:
+    m = re.match(r"^\s*([A-Za-z0-9_.\-\[\]]+)\s*(.*?)\s*(;.*)?$", req)
+    assert m, req
+    return m[1].lower(), m[2].replace(" ", "")
+
+
+def _pyproject_requirements() -> dict[str, str]:
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    reqs = list(meta["dependencies"])
+    for extra in ("dev", "lab"):
+        reqs += meta["optional-dependencies"][extra]
+    out = {}
+    for req in reqs:
+        name, spec = _split(req)
+        out[CONDA_NAME.get(name, name)] = spec
+    return out
+
+
+def _environment_requirements() -> dict[str, str]:
+    out = {}
+    text = (ROOT / "environment.yml").read_text()
+    for line in text.split("\ndependencies:\n", 1)[1].splitlines():
+        m = re.match(r"^  - ([A-Za-z0-9_.\-]+)(.*)$", line)
+        if m and m[1] not in ("python", "pip"):
+            out[m[1].lower()] = m[2].strip().replace(" ", "")
+    return out
+
+
+def test_environment_yml_mirrors_pyproject():
+    pip, conda = _pyproject_requirements(), _environment_requirements()
+    assert set(pip) == set(conda), (
+        f"only in pyproject.toml: {sorted(set(pip) - set(conda))}; "
+        f"only in environment.yml: {sorted(set(conda) - set(pip))}"
+    )
+    differ = {k: (pip[k], conda[k]) for k in pip if pip[k] != conda[k]}
+    assert not differ, f"version bounds differ (pyproject, environment.yml): {differ}"
+
+
+def test_user_facing_torch_requirement_is_a_range():
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    (torch,) = [r for r in meta["dependencies"] if r.startswith("torch")]
+    assert ">=" in torch and "==" not in torch
+
+
+def _notebooks():
+    return sorted((ROOT / "notebooks").glob("*.ipynb")) + sorted(
+        (ROOT / "tests" / "fixtures").glob("*.ipynb")
+    )
+
+
+def test_notebooks_are_committed_without_outputs():
+    dirty = []
+    for path in _notebooks():
+        nb = nbformat.read(path, as_version=4)
+        if any(
+            c.get("outputs") or c.get("execution_count") for c in nb.cells if c.cell_type == "code"
+        ):
+            dirty.append(path.name)
+    assert not dirty, f"strip them: python -m minimal_autoavatar.course strip {' '.join(dirty)}"
+
+
+def test_fast_mode_is_read_in_one_place():
+    readers = [
+        p.relative_to(ROOT).as_posix()
+        for d in ("minimal_autoavatar", "data_synth", "notebooks", "benchmarks")
+        for p in (ROOT / d).rglob("*")
+        if p.suffix in (".py", ".ipynb") and "AUTOAVATAR_FAST" in p.read_text()
+    ]
+    assert readers == ["minimal_autoavatar/settings.py"], readers
+
+
+def test_ci_runs_the_readme_test_command():
+    readme = (ROOT / "README.md").read_text()
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "make test" in readme and "make demo" in readme
+    assert re.search(r"^make test\b", ci, re.M)
