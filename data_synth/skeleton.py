@@ -41,10 +41,19 @@ def forward_kinematics(
     check_shape("root_trans", root_trans, (3,))
     check_shape("rest_joints", rest_joints, (NUM_JOINTS, 3))
     rest_joints = rest_joints.to(local_quats)
-    glob = [local_quats[..., 0, :]]
+    glob = global_rotations(local_quats)
     pos = [rest_joints[0] + root_trans]
     for j in range(1, NUM_JOINTS):
         p = PARENTS[j]
-        glob.append(quat_mul(glob[p], local_quats[..., j, :]))
-        pos.append(pos[p] + quat_rotate(glob[p], rest_joints[j] - rest_joints[p]))
-    return torch.stack(glob, dim=-2), torch.stack(pos, dim=-2)
+        pos.append(pos[p] + quat_rotate(glob[..., p, :], rest_joints[j] - rest_joints[p]))
+    return glob, torch.stack(pos, dim=-2)
+
+
+def global_rotations(local_quats: torch.Tensor) -> torch.Tensor:
+    """Rotation of every joint's frame to the world: the product of the local rotations
+    from the root down to the joint. local_quats: (..., 24, 4). Returns (..., 24, 4)."""
+    check_shape("local_quats", local_quats, (NUM_JOINTS, 4))
+    glob = [local_quats[..., 0, :]]
+    for j in range(1, NUM_JOINTS):
+        glob.append(quat_mul(glob[PARENTS[j]], local_quats[..., j, :]))
+    return torch.stack(glob, dim=-2)

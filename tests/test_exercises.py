@@ -3,6 +3,9 @@ with a message that names the exercise and the failing case."""
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -37,7 +40,8 @@ def _quat_mul_flat(a, b):  # forgets the batch dimensions
     return geometry.quat_mul(a.reshape(-1, 4), b.reshape(-1, 4))
 
 
-# check function -> (reference solution, plausible wrong answers)
+# check function -> (reference solution, plausible wrong answers); the checks of notebook
+# NN are listed in tests/exercises_nbNN.py, merged here.
 CASES = {
     "check_quat_mul": (
         geometry.quat_mul,
@@ -45,10 +49,16 @@ CASES = {
          _quat_mul_flat],
     ),
 }  # fmt: skip
+for _path in sorted(Path(__file__).parent.glob("exercises_nb*.py")):
+    _spec = importlib.util.spec_from_file_location(_path.stem, _path)
+    _module = importlib.util.module_from_spec(_spec)
+    _spec.loader.exec_module(_module)
+    assert not set(_module.CASES) & set(CASES), f"{_path.name} repeats a check"
+    CASES.update(_module.CASES)
 
 
 def test_every_check_is_covered():
-    checks = {name for name in ex.__all__ if name.startswith("check_")}
+    checks = set(ex.CHECKS)
     assert checks == set(CASES), f"add the missing checks to CASES: {checks ^ set(CASES)}"
 
 

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
+
+from data_synth.softtissue import oscillator_step
 
 from ..geometry import quat_from_axis_angle, quat_mul
 from ._harness import Case, run_cases
+
+__all__ = ["check_quat_mul", "check_oscillator_step"]
 
 
 def _random_quats(n: int, seed: int) -> torch.Tensor:
@@ -35,4 +42,57 @@ def check_quat_mul(func) -> None:
         atol=1e-9,
         hint="the vector part is a_w b_v + b_w a_v + a_v x b_v; the cross product's order "
         "decides which rotation is applied first.",
+    )
+
+
+def check_oscillator_step(func) -> None:
+    """Exercise 0.2: the exact step ``(s, v) -> (s(h), v(h))`` of a damped oscillator
+    s'' = -omega^2 s - 2 zeta omega s' + u under constant forcing u."""
+    w3 = 2 * math.pi * 3.0  # a 3 Hz fat oscillator
+    rng = np.random.default_rng(0)
+    n = 50
+    batch = (
+        rng.normal(0.0, 0.01, n),  # s, metres
+        rng.normal(0.0, 0.2, n),  # v, metres/s
+        rng.normal(0.0, 5.0, n),  # u, metres/s^2
+        2 * math.pi * rng.uniform(2.0, 8.0, n),  # omega: fat to muscle
+        rng.uniform(0.1, 0.5, n),  # zeta
+        1.0 / 60.0,
+    )
+
+    def arr(*x):
+        return np.array(x, dtype=np.float64)
+
+    cases = [
+        Case("free ringing from 2 cm, one frame at 60 fps",
+             (arr(0.02), arr(0.0), arr(0.0), arr(w3), arr(0.15), 1 / 60)),
+        Case("free ringing from an initial velocity of 0.5 m/s",
+             (arr(0.0), arr(0.5), arr(0.0), arr(w3), arr(0.15), 1 / 60)),
+        Case("a constant push of 5 m/s^2 from rest (s tends to u / omega^2)",
+             (arr(0.0, 0.0), arr(0.0, 0.0), arr(5.0, 5.0), arr(w3, w3), arr(0.15, 0.15),
+              1 / 60)),
+        Case("a constant push held for 3 s: settled at u / omega^2",
+             (arr(0.0), arr(0.0), arr(5.0), arr(w3), arr(0.3), 3.0)),
+        Case("no damping (zeta = 0)",
+             (arr(0.01), arr(0.1), arr(2.0), arr(w3), arr(0.0), 1 / 60)),
+        Case("heavy damping (zeta = 0.95)",
+             (arr(0.01), arr(0.1), arr(2.0), arr(w3), arr(0.95), 1 / 60)),
+        Case("a batch of 50 vertices with their own omega, zeta, s, v, u", batch),
+        Case("scalar omega and zeta shared by 3 vertices",
+             (arr(0.01, 0.0, -0.01), arr(0.0, 0.1, 0.0), arr(0.0, 0.0, 3.0), w3, 0.2, 1 / 60)),
+        Case("a long step, h = 0.5 s (one and a half periods of 3 Hz)",
+             (arr(0.02), arr(0.0), arr(1.0), arr(w3), arr(0.1), 0.5)),
+        Case("h = 0 changes nothing",
+             (arr(0.02), arr(0.3), arr(1.0), arr(w3), arr(0.1), 0.0)),
+    ]  # fmt: skip
+    run_cases(
+        "Exercise 0.2 (oscillator_step)",
+        func,
+        oscillator_step,
+        cases,
+        atol=1e-10,
+        rtol=1e-8,
+        hint="write e = s - u / omega^2, step e with the free solution (it rings at the damped "
+        "frequency omega_d = omega sqrt(1 - zeta^2) and decays as exp(-zeta omega h)), then "
+        "add u / omega^2 back; an Euler step is not exact.",
     )

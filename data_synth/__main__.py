@@ -1,0 +1,103 @@
+"""Command line of the procedural world.
+
+python -m data_synth build --preset tutorial [--root DIR]
+python -m data_synth info [--root DIR]
+python -m data_synth stats --preset tutorial [--root DIR]
+python -m data_synth export --preset tiny --subject A --motion jumping_jacks --frame 10 --out DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import dataset
+
+
+def _info(root: Path) -> int:
+    print(f"data root: {root}  (set by --root, ${dataset.DATA_ENV} or the default)")
+    for preset, config in dataset.PRESETS.items():
+        folder = root / preset
+        problems = dataset.verify(preset, root, check_hashes=True)
+        if not (folder / "manifest.json").exists():
+            print(f"  {preset:9s} not built  (python -m data_synth build --preset {preset})")
+            continue
+        manifest = json.loads((folder / "manifest.json").read_text())
+        size = sum(f["bytes"] for f in manifest.get("files", {}).values()) / 2**20
+        status = "ok" if not problems else "NEEDS REBUILD: " + "; ".join(problems)
+        n = len(config.subjects) * len(config.motions)
+        print(
+            f"  {preset:9s} {n} sequences x {config.n_frames} frames, {size:.1f} MiB, "
+            f"template '{config.template_size}', {status}"
+        )
+        for split, clips in dataset.splits(config).items():
+            frames = sum(c.n_frames for c in clips)
+            names = ", ".join(f"{c.subject}/{c.motion}[{c.start}:{c.stop}]" for c in clips)
+            print(f"      {split:13s} {frames:5d} frames: {names}")
+    return 0
+
+
+def _export(args) -> int:
+    from .body import template_to_trimesh
+    from .scanner import scan_to_trimesh
+
+    ds = dataset.Dataset(args.preset, args.root)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"{args.subject}_{args.motion}_{args.frame:04d}"
+    template = ds.template(args.subject)
+    scan = ds.scan(args.subject, args.motion, args.frame)
+    scan_to_trimesh(scan).export(out / f"{stem}_scan.ply")
+    true = ds.true_surface(args.subject, args.motion)[args.frame]
+    template_to_trimesh(template, true).export(out / f"{stem}_true.obj")
+    fit, _ = ds.fitted_body(args.subject, args.motion)
+    template_to_trimesh(template, fit[args.frame]).export(out / f"{stem}_fit.obj")
+    template_to_trimesh(template).export(out / f"{args.subject}_template.obj")
+    for p in sorted(out.glob(f"{stem}_*")) + [out / f"{args.subject}_template.obj"]:
+        print(f"wrote {p}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m data_synth",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--root", type=Path, default=None, help="data folder (default: see info)")
+    sub = parser.add_subparsers(dest="command", required=True)
+    b = sub.add_parser("build", help="generate a preset's dataset")
+    b.add_argument("--preset", default="tutorial", choices=sorted(dataset.PRESETS))
+    sub.add_parser("info", help="what is on disk, and whether it is usable")
+    s = sub.add_parser("stats", help="measured scan noise, holes and dynamics of a preset")
+    s.add_argument("--preset", default="tutorial", choices=sorted(dataset.PRESETS))
+    s.add_argument("--frames", type=int, default=4, help="frames re-scanned per sequence")
+    e = sub.add_parser("export", help="write one frame's scan (PLY) and surfaces (OBJ)")
+    e.add_argument("--preset", default="tutorial", choices=sorted(dataset.PRESETS))
+    e.add_argument("--subject", default="A")
+    e.add_argument("--motion", default="jumping_jacks")
+    e.add_argument("--frame", type=int, default=40)
+    e.add_argument("--out", default="outputs/export")
+    for p in (b, s, e):  # --root also accepted after the command
+        p.add_argument("--root", type=Path, default=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    root = Path(args.root) if args.root else dataset.default_root()
+
+    if args.command == "build":
+        dataset.build(args.preset, root)
+        return 0
+    if args.command == "info":
+        return _info(root)
+    if args.command == "stats":
+        from .stats import print_stats
+
+        print_stats(dataset.Dataset(args.preset, root), frames_per_sequence=args.frames)
+        return 0
+    args.root = root
+    return _export(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

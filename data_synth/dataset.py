@@ -1,0 +1,510 @@
+"""The dataset: presets, splits, the on-disk cache with its manifest, and loading.
+
+One sequence is one subject performing one motion. Building it runs the whole world:
+
+    motion (true pose) -> posed template + personal offsets -> soft-tissue dynamics
+    -> true surface -> virtual depth cameras -> raw scan -> surface samples
+    true pose -> smooth fitting errors -> fitted pose (all a model ever sees)
+    fitted template x raw scan -> ground-truth signed heights (stage-1 training)
+
+What a model trains on is stored (fitted poses, scan surface samples with normals,
+ground-truth heights); what only oracle metrics need is stored too (true poses and
+dynamic offsets, from which the true surface in template topology is recomputed
+exactly). A raw scan mesh is not stored: every frame's scan is drawn from its own
+seed, so :meth:`Dataset.scan` regenerates it bit for bit when a notebook or an export
+needs one.
+
+Files: ``<root>/<preset>/<subject>/<motion>.npz`` and ``<root>/<preset>/manifest.json``
+(format version, config, seed, generator version, per-file sha256). The manifest is
+written last, so an interrupted build never looks complete. The root is, in order:
+the ``root`` argument, ``$AUTOAVATAR_DATA``, ``data/`` in a source checkout,
+``~/.cache/minimal-autoavatar``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import time
+import multiprocessing
+import zipfile
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .body import Template, build_template, pose_template
+from .fits import fit_poses
+from .motions import MOTION_NAMES, make_motion
+from .scanner import Scan, ScannerConfig, sample_scan_surface, scan_mesh
+from .softtissue import simulate, tissue_params
+from .subjects import SUBJECTS, get_subject, personal_offsets
+
+FORMAT_VERSION = 1
+DATA_ENV = "AUTOAVATAR_DATA"
+H_MIN, H_MAX = -0.02, 0.08  # paper Sec. 3.1: the signed-height search range, metres
+_REPO = Path(__file__).resolve().parent.parent
+
+
+class DatasetError(RuntimeError):
+    """The dataset on disk is missing, incomplete, corrupt or stale."""
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """Everything that determines a dataset's bytes (with the generator's code)."""
+
+    preset: str
+    template_size: str
+    subjects: tuple[str, ...]
+    motions: tuple[str, ...]
+    n_frames: int  # per sequence, at ``fps``
+    n_surface_samples: int  # scan surface points with normals stored per frame
+    scanner: ScannerConfig = field(default_factory=ScannerConfig)
+    fps: float = 60.0
+    ramp_s: float = 0.4  # each motion starts at rest and ramps in over this time
+    seed: int = 0
+    # Paper Sec. 4.1: the second halves of these motions form the interpolation set.
+    interpolation_motions: tuple[str, ...] = ("chicken_wings", "running_on_spot")
+    # ...and one motion per subject, never trained on, the extrapolation set.
+    extrapolation_motion: tuple[tuple[str, str], ...] = (
+        ("A", "one_leg_jump"),
+        ("B", "one_leg_loose"),
+    )
+
+    def to_json(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+PRESETS: dict[str, DatasetConfig] = {
+    # unit tests and fast mode: seconds. Four motions only, so both subjects extrapolate
+    # to one_leg_jump (the tutorial and full presets follow the paper's splits exactly).
+    "tiny": DatasetConfig(
+        preset="tiny",
+        template_size="tiny",
+        subjects=("A", "B"),
+        motions=("chicken_wings", "running_on_spot", "jumping_jacks", "one_leg_jump"),
+        n_frames=30,
+        n_surface_samples=1500,
+        scanner=ScannerConfig(image_size=(64, 48)),
+        ramp_s=0.1,
+        extrapolation_motion=(("A", "one_leg_jump"), ("B", "one_leg_jump")),
+    ),
+    # the notebooks and the shipped tutorial model
+    "tutorial": DatasetConfig(
+        preset="tutorial",
+        template_size="tutorial",
+        subjects=("A", "B"),
+        motions=MOTION_NAMES,
+        n_frames=120,
+        n_surface_samples=4000,
+    ),
+    # paper-like frame counts (DFaust sequences are a few hundred frames)
+    "full": DatasetConfig(
+        preset="full",
+        template_size="large",
+        subjects=("A", "B"),
+        motions=MOTION_NAMES,
+        n_frames=360,
+        n_surface_samples=10000,
+        scanner=ScannerConfig(image_size=(192, 144)),
+    ),
+}
+
+
+def get_config(preset: str) -> DatasetConfig:
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}.")
+    return PRESETS[preset]
+
+
+def default_root() -> Path:
+    """Where datasets live unless told otherwise (see the module docstring)."""
+    if os.environ.get(DATA_ENV):
+        return Path(os.environ[DATA_ENV]).expanduser()
+    if (_REPO / "pyproject.toml").exists():
+        return _REPO / "data"
+    return Path.home() / ".cache" / "minimal-autoavatar"
+
+
+def generator_version() -> str:
+    """sha256 of the world's source code: data built by other code is stale."""
+    h = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        if path.name not in ("__main__.py",):
+            h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------- splits
+
+
+@dataclass(frozen=True)
+class Clip:
+    """Frames ``[start, stop)`` of one sequence."""
+
+    subject: str
+    motion: str
+    start: int
+    stop: int
+
+    @property
+    def n_frames(self) -> int:
+        return self.stop - self.start
+
+
+def splits(config: DatasetConfig) -> dict[str, list[Clip]]:
+    """The paper's protocol (Sec. 4.1) for every subject: ``train``, ``interpolation``
+    (second halves of the interpolation motions; their first halves are trained on)
+    and ``extrapolation`` (one motion per subject that is never trained on)."""
+    extrap = dict(config.extrapolation_motion)
+    out: dict[str, list[Clip]] = {"train": [], "interpolation": [], "extrapolation": []}
+    half = config.n_frames // 2
+    for s in config.subjects:
+        for m in config.motions:
+            if m == extrap.get(s):
+                out["extrapolation"].append(Clip(s, m, 0, config.n_frames))
+            elif m in config.interpolation_motions:
+                out["train"].append(Clip(s, m, 0, half))
+                out["interpolation"].append(Clip(s, m, half, config.n_frames))
+            else:
+                out["train"].append(Clip(s, m, 0, config.n_frames))
+    return out
+
+
+# ---------------------------------------------------------------------- generation
+
+
+def _seed(config: DatasetConfig, subject: str, motion: str) -> np.random.SeedSequence:
+    # Names, not list positions, so adding a motion to a preset changes no other sequence.
+    key = [config.seed] + list(f"{subject}/{motion}".encode())
+    return np.random.SeedSequence(key)
+
+
+def _frame_rngs(config: DatasetConfig, subject: str, motion: str) -> list[np.random.Generator]:
+    seq = _seed(config, subject, motion).spawn(config.n_frames + 2)
+    return [np.random.default_rng(s) for s in seq[2:]]
+
+
+def _motion_and_fit(config: DatasetConfig, subject: str, motion: str):
+    seq = _seed(config, subject, motion).spawn(config.n_frames + 2)
+    motion_seed = int(seq[0].generate_state(1)[0])
+    mot = make_motion(
+        motion, config.n_frames, fps=config.fps, seed=motion_seed, ramp_s=config.ramp_s
+    )
+    fq, ft = fit_poses(mot.local_quats, mot.root_trans, np.random.default_rng(seq[1]))
+    return mot, fq, ft
+
+
+def true_surface_from(template: Template, offsets: torch.Tensor, quats, trans, dynamic):
+    """The true surface in template topology: template + personal offsets, posed with the
+    true pose, plus the dynamic offsets along the posed normals. Returns (N, V, 3)."""
+    verts, normals = pose_template(template, quats, trans, rest_offsets=offsets)
+    return verts + dynamic[..., None] * normals
+
+
+def generate_sequence(config: DatasetConfig, subject: str, motion: str, progress=None) -> dict:
+    """All stored arrays of one sequence (numpy, float32 unless noted)."""
+    from minimal_autoavatar.observer import signed_heights_from_mesh
+
+    subj = get_subject(subject)
+    template = build_template(subj, config.template_size)
+    offsets = personal_offsets(template, subj)
+    mot, fit_q, fit_t = _motion_and_fit(config, subject, motion)
+    with torch.no_grad():
+        skinned, normals = pose_template(template, mot.local_quats, mot.root_trans, offsets)
+        dynamic = simulate(skinned, normals, tissue_params(template, subj), fps=config.fps)
+        # Stored as float32; the true surface is computed from exactly what is stored so
+        # that Dataset.scan() regenerates this build's scans bit for bit.
+        dynamic = torch.as_tensor(dynamic, dtype=torch.float32)
+        true_verts = true_surface_from(template, offsets, mot.local_quats, mot.root_trans, dynamic)
+        fit_verts, fit_normals = pose_template(template, fit_q, fit_t)
+    faces = template.faces.numpy()
+    n, s = config.n_frames, config.n_surface_samples
+    points = np.zeros((n, s, 3), np.float32)
+    point_normals = np.zeros((n, s, 3), np.float16)
+    heights = np.zeros((n, template.num_verts), np.float32)
+    n_scan_points = np.zeros(n, np.int32)
+    for f, rng in enumerate(_frame_rngs(config, subject, motion)):
+        scan = scan_mesh(true_verts[f].numpy(), faces, config.scanner, rng)
+        p, pn = sample_scan_surface(scan, s, rng)
+        points[f], point_normals[f] = p, pn.astype(np.float16)
+        heights[f] = signed_heights_from_mesh(
+            scan.points, scan.faces, fit_verts[f], fit_normals[f], h_min=H_MIN, h_max=H_MAX
+        ).numpy()
+        n_scan_points[f] = len(scan.points)
+        if progress is not None:
+            progress.update(1)
+    return {
+        "fit_quats": fit_q.numpy().astype(np.float32),
+        "fit_trans": fit_t.numpy().astype(np.float32),
+        "true_quats": mot.local_quats.numpy().astype(np.float32),
+        "true_trans": mot.root_trans.numpy().astype(np.float32),
+        "dynamic_offsets": dynamic.numpy().astype(np.float32),
+        "scan_points": points,
+        "scan_normals": point_normals,
+        "gt_heights": heights,
+        "n_scan_points": n_scan_points,
+    }
+
+
+def _write_npz(path: Path, arrays: dict) -> None:
+    """An uncompressed .npz with fixed timestamps, so the same arrays give the same bytes,
+    written to a temporary file and renamed into place (never half a file)."""
+    tmp = path.with_suffix(".npz.tmp")
+    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as zf:
+        for name, arr in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+            zf.writestr(
+                zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue()
+            )
+    os.replace(tmp, path)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _single_threaded() -> None:
+    os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
+
+
+def _write_sequence(folder: Path, config: DatasetConfig, subject: str, motion: str, bar=None):
+    _write_npz(folder / subject / f"{motion}.npz", generate_sequence(config, subject, motion, bar))
+
+
+def build(preset: str = "tutorial", root: str | Path | None = None, quiet: bool = False) -> Path:
+    """Generate a preset's dataset under ``root``; returns the preset's folder.
+
+    Deterministic: the same preset and code write byte-identical files.
+    """
+    config = get_config(preset)
+    folder = Path(root or default_root()) / preset
+    folder.mkdir(parents=True, exist_ok=True)
+    manifest_path = folder / "manifest.json"
+    manifest_path.unlink(missing_ok=True)  # incomplete until the new manifest is written
+    t0 = time.perf_counter()
+    jobs = [(s, m) for s in config.subjects for m in config.motions]
+    for subject in config.subjects:
+        (folder / subject).mkdir(exist_ok=True)
+    total = len(jobs) * config.n_frames
+    # Sequences are independent: one process per core, each single-threaded (BLAS and
+    # torch threads would only compete for the same cores). Small builds stay in-process.
+    workers = 1 if total < 1000 else min(len(jobs), os.cpu_count() or 1)
+    with tqdm(total=total, desc=f"building {preset}", unit="frame", disable=quiet) as bar:
+        if workers == 1:
+            for subject, motion in jobs:
+                _write_sequence(folder, config, subject, motion, bar)
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(workers, ctx, initializer=_single_threaded) as pool:
+                futures = [pool.submit(_write_sequence, folder, config, s, m) for s, m in jobs]
+                for fut in as_completed(futures):
+                    fut.result()
+                    bar.update(config.n_frames)
+    files = {}
+    for subject, motion in jobs:
+        rel = f"{subject}/{motion}.npz"
+        files[rel] = {"sha256": _sha256(folder / rel), "bytes": (folder / rel).stat().st_size}
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "preset": preset,
+        "seed": config.seed,
+        "generator": generator_version(),
+        "config": config.to_json(),
+        "files": files,
+    }
+    tmp = manifest_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, manifest_path)
+    if not quiet:
+        size = sum(f["bytes"] for f in files.values()) / 2**20
+        print(
+            f"{preset}: {len(files)} sequences, {total} frames, {size:.1f} MiB in "
+            f"{time.perf_counter() - t0:.1f} s -> {folder}"
+        )
+    return folder
+
+
+# -------------------------------------------------------------------------- loading
+
+
+def verify(preset: str, root: str | Path | None = None, check_hashes: bool = True) -> list[str]:
+    """Problems with a preset's files on disk (empty list: ready to use)."""
+    config = get_config(preset)
+    folder = Path(root or default_root()) / preset
+    path = folder / "manifest.json"
+    if not path.exists():
+        return [f"no dataset at {folder} (no manifest.json)"]
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        return [f"{path} is not valid JSON ({err})"]
+    problems = []
+    if manifest.get("format_version") != FORMAT_VERSION:
+        problems.append(
+            f"format version {manifest.get('format_version')}, expected {FORMAT_VERSION}"
+        )
+    if manifest.get("config") != config.to_json():
+        problems.append("built with another configuration of this preset (stale)")
+    if manifest.get("generator") != generator_version():
+        problems.append("built by another version of data_synth (stale)")
+    expected = {f"{s}/{m}.npz" for s in config.subjects for m in config.motions}
+    if set(manifest.get("files", {})) != expected:
+        problems.append("the manifest lists other files than the preset has")
+    for rel, meta in manifest.get("files", {}).items():
+        p = folder / rel
+        if not p.exists():
+            problems.append(f"{rel} is missing")
+        elif p.stat().st_size != meta["bytes"]:
+            problems.append(
+                f"{rel} has {p.stat().st_size} bytes, expected {meta['bytes']} (truncated?)"
+            )
+        elif check_hashes and _sha256(p) != meta["sha256"]:
+            problems.append(f"{rel} does not match its sha256 (corrupt or modified)")
+    return problems
+
+
+def manifest_hash(preset: str, root: str | Path | None = None) -> str:
+    """sha256 of the manifest file: names the exact data a model was trained on."""
+    return _sha256(Path(root or default_root()) / preset / "manifest.json")[:16]
+
+
+@dataclass
+class Sequence:
+    """The stored arrays of one sequence as torch tensors (see :func:`generate_sequence`).
+
+    fit_quats (N, 24, 4), fit_trans (N, 3): the fitted poses, the model's only pose input.
+    true_quats, true_trans: the true poses (oracle metrics only).
+    dynamic_offsets (N, V): true soft-tissue offsets along the posed normals, metres.
+    scan_points, scan_normals (N, S, 3): scan surface samples and their estimated normals.
+    gt_heights (N, V): signed heights of the fitted template on the raw scan, metres.
+    n_scan_points (N,): raw scan size per frame.
+    """
+
+    subject: str
+    motion: str
+    fit_quats: torch.Tensor
+    fit_trans: torch.Tensor
+    true_quats: torch.Tensor
+    true_trans: torch.Tensor
+    dynamic_offsets: torch.Tensor
+    scan_points: torch.Tensor
+    scan_normals: torch.Tensor
+    gt_heights: torch.Tensor
+    n_scan_points: torch.Tensor
+
+    @property
+    def n_frames(self) -> int:
+        return self.fit_quats.shape[0]
+
+
+class Dataset:
+    """A verified dataset on disk. ``Dataset("tutorial")`` builds it first when missing or
+    stale (``build_if_needed=False`` raises :class:`DatasetError` instead)."""
+
+    def __init__(
+        self,
+        preset: str = "tutorial",
+        root=None,
+        build_if_needed: bool = True,
+        check_hashes: bool = True,
+    ):
+        self.config = get_config(preset)
+        self.preset = preset
+        self.root = Path(root or default_root())
+        self.folder = self.root / preset
+        problems = verify(preset, self.root, check_hashes)
+        if problems:
+            if not build_if_needed:
+                raise DatasetError(
+                    f"The '{preset}' dataset at {self.folder} cannot be used: "
+                    + "; ".join(problems)
+                    + f". Rebuild it with: python -m data_synth build --preset {preset}"
+                    + (f" --root {self.root}" if root else "")
+                )
+            print(f"The '{preset}' dataset needs building ({problems[0]}); building it now.")
+            build(preset, self.root)
+        self.splits = splits(self.config)
+        self._cache: dict[tuple[str, str], Sequence] = {}
+
+    def __repr__(self) -> str:
+        c = self.config
+        return (
+            f"Dataset({self.preset!r}: {len(c.subjects)} subjects x {len(c.motions)} motions "
+            f"x {c.n_frames} frames at {c.fps:g} fps, at {self.folder})"
+        )
+
+    @cached_property
+    def manifest_hash(self) -> str:
+        return manifest_hash(self.preset, self.root)
+
+    def template(self, subject: str) -> Template:
+        """The subject's template body (the fitted SMPL analogue)."""
+        return build_template(get_subject(subject), self.config.template_size)
+
+    def personal_offsets(self, subject: str) -> torch.Tensor:
+        """(V,) metres: where the subject's true surface sits off the template at rest."""
+        return personal_offsets(self.template(subject), get_subject(subject))
+
+    def sequence(self, subject: str, motion: str) -> Sequence:
+        if subject not in self.config.subjects or motion not in self.config.motions:
+            raise ValueError(
+                f"no sequence {subject}/{motion} in '{self.preset}': subjects "
+                f"{list(self.config.subjects)}, motions {list(self.config.motions)}."
+            )
+        key = (subject, motion)
+        if key not in self._cache:
+            with np.load(self.folder / subject / f"{motion}.npz") as z:
+                arrays = {
+                    k: torch.from_numpy(
+                        z[k].astype(np.float32) if z[k].dtype == np.float16 else z[k]
+                    )
+                    for k in z.files
+                }
+            self._cache[key] = Sequence(subject, motion, **arrays)
+        return self._cache[key]
+
+    def true_surface(self, subject: str, motion: str) -> torch.Tensor:
+        """(N, V, 3) metres: the true surface in template topology, every frame."""
+        seq = self.sequence(subject, motion)
+        template = self.template(subject)
+        with torch.no_grad():
+            return true_surface_from(
+                template,
+                self.personal_offsets(subject),
+                seq.true_quats,
+                seq.true_trans,
+                seq.dynamic_offsets,
+            )
+
+    def fitted_body(self, subject: str, motion: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, V, 3) vertices and normals of the template posed with the fitted poses."""
+        seq = self.sequence(subject, motion)
+        with torch.no_grad():
+            return pose_template(self.template(subject), seq.fit_quats, seq.fit_trans)
+
+    def scan(self, subject: str, motion: str, frame: int) -> Scan:
+        """The raw scan of one frame, regenerated from its seed (identical to the build's)."""
+        if not 0 <= frame < self.config.n_frames:
+            raise ValueError(f"frame must be in [0, {self.config.n_frames}), got {frame}.")
+        verts = self.true_surface(subject, motion)[frame].numpy()
+        rng = _frame_rngs(self.config, subject, motion)[frame]
+        return scan_mesh(verts, self.template(subject).faces.numpy(), self.config.scanner, rng)
+
+
+def available_subjects() -> list[str]:
+    return sorted(SUBJECTS)

@@ -1,0 +1,450 @@
+"""Per-vertex inputs of the dynamic feature encoder (paper Sec. 3.2), before the UV map.
+
+At frame t the encoder sees T + 1 poses p_{t-T+1} ... p_{t+1} and T height vectors
+H_{t-T+1} ... H_t (T = 3 in the paper). From them:
+
+* pose derivatives dp_k = p_k p_{k-1}^-1, k = t-T+2 ... t+1 (T of them), Eq. (1);
+* height derivatives dH_k = H_k - H_{k-1}, k = t-T+2 ... t (T - 1 of them), Eq. (1),
+  passed through g(x) = sign(x) ln(alpha |x| + 1) beta to emphasise small values;
+* pose localization L(p) = (W . w_j) o p, Eq. (2), which zeroes, for each vertex j, the
+  joints outside the 1-ring of the joints that skin it (no long-range spurious
+  correlations); the root's derivative (rotation and translation) is not localized.
+
+Everything is per frame: derivatives are differences between consecutive frames (at 60 fps),
+not divided by the frame time. Quaternions are (w, x, y, z) with w >= 0 (q and -q are the
+same rotation; fixing the hemisphere keeps the features continuous). The channels computed
+here are splatted into the UV map and fed to the UNet by another module.
+
+The pieces can be switched off, so that the baselines of Table 1 are configurations:
+Pose (p_{t+1} only), Pose+dPose (p_{t+1} and {dp_k}), and the full model (heights too).
+
+`DynamicFeatureEncoder` puts it together: these channels are splatted into the UV map
+(`minimal_autoavatar.uv`), a UNet (`minimal_autoavatar.unet`) turns them into the feature
+map Z_uv, and Z_uv resampled at the vertices gives Z_{t+1} (M x C).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import torch
+import torch.nn as nn
+
+from minimal_autoavatar.geometry import check_shape, quat_conjugate, quat_mul, quat_normalize
+from minimal_autoavatar.unet import UNet, UNetConfig
+from minimal_autoavatar.uv import UVRasterizer
+
+__all__ = [
+    "G_ALPHA",
+    "G_BETA",
+    "HEIGHT_SCALE",
+    "pose_derivatives",
+    "root_velocity",
+    "joint_association_matrix",
+    "localize_pose",
+    "height_derivatives",
+    "g_transform",
+    "scale_heights",
+    "pose_features",
+    "pose_channels",
+    "height_features",
+    "height_channels",
+    "vertex_inputs",
+    "vertex_input_channels",
+    "EncoderConfig",
+    "ENCODER_VARIANTS",
+    "ENCODER_SIZES",
+    "encoder_config",
+    "DynamicFeatureEncoder",
+]
+
+G_ALPHA = 1000.0  # g(x) of Sec. 3.2: 1 mm maps to beta ln 2, 1 cm to beta ln 11
+G_BETA = 0.25
+HEIGHT_SCALE = 20.0  # H_t enters as 20 H_t (authors' code): the 10 cm search range spans 2
+
+
+def _check_unit(name: str, q: torch.Tensor) -> None:
+    if q.numel() and float((q.norm(dim=-1) - 1.0).abs().max()) > 1e-3:
+        raise ValueError(
+            f"{name} must hold unit quaternions (w, x, y, z); normalise them first "
+            "(geometry.quat_normalize)."
+        )
+
+
+def pose_derivatives(quats: torch.Tensor) -> torch.Tensor:
+    """Eq. (1): dp_k = p_k p_{k-1}^-1 for every joint.
+
+    quats: (..., T+1, J, 4) unit quaternions (w, x, y, z) of T+1 consecutive frames, T >= 1.
+    Returns (..., T, J, 4), unit, w >= 0: entry k-1 rotates frame k-1's rotation into frame
+    k's (dp_k p_{k-1} = p_k, "first p_{k-1}, then dp_k"), the identity for a joint at rest.
+    """
+    check_shape("quats", quats, (-1, -1, 4), "Pass poses as (..., T+1, J, 4) quaternions.")
+    if quats.shape[-3] < 2:
+        raise ValueError(
+            f"quats must hold at least 2 frames along dim -3 to take derivatives, got "
+            f"{quats.shape[-3]}: pass (..., T+1, J, 4) with T >= 1."
+        )
+    _check_unit("quats", quats)
+    return quat_normalize(quat_mul(quats[..., 1:, :, :], quat_conjugate(quats[..., :-1, :, :])))
+
+
+def root_velocity(root_trans: torch.Tensor) -> torch.Tensor:
+    """Root translation derivatives t_k - t_{k-1}, the translation part of the root's dp_k.
+
+    root_trans: (..., T+1, 3) metres, T >= 1. Returns (..., T, 3), metres per frame, in the
+    world frame (like the root's rotation derivative of Eq. (1)).
+    """
+    check_shape("root_trans", root_trans, (-1, 3), "Pass (..., T+1, 3) metres.")
+    if root_trans.shape[-2] < 2:
+        raise ValueError(
+            f"root_trans must hold at least 2 frames along dim -2, got {root_trans.shape[-2]}."
+        )
+    return root_trans[..., 1:, :] - root_trans[..., :-1, :]
+
+
+def joint_association_matrix(parents: Sequence[int]) -> torch.Tensor:
+    """The J x J association matrix W of Eq. (2).
+
+    parents: length J, parents[j] the parent of joint j, -1 for the root (e.g.
+    data_synth.skeleton.PARENTS). Returns W (J, J) float32 with W[n, m] = 1 if joint n is in
+    the 1-ring of joint m in the kinematic tree (m itself, its parent, its children), else
+    0. The 1-ring relation is mutual, so W is symmetric with ones on the diagonal.
+    """
+    parents = [int(p) for p in parents]
+    J = len(parents)
+    if J == 0 or sum(p == -1 for p in parents) != 1:
+        raise ValueError(
+            f"parents must list one parent per joint with exactly one root (-1), got {parents}."
+        )
+    if any(p < -1 or p >= J or p == j for j, p in enumerate(parents)):
+        raise ValueError(f"parents must hold joint indices in [-1, {J}) other than self.")
+    W = torch.eye(J)
+    for j, p in enumerate(parents):
+        if p >= 0:
+            W[j, p] = W[p, j] = 1.0
+    return W
+
+
+def localize_pose(features: torch.Tensor, weights: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+    """Eq. (2): L(p) = (W . w_j) o p, for every vertex j.
+
+    features: (..., J, C), one C-vector per joint (a quaternion, C = 4).
+    weights: (V, J) skinning weights w_j of the V vertices (rows usually sum to 1).
+    W: (J, J) association matrix (`joint_association_matrix`).
+    Returns (..., V, J, C): vertex j sees joint n's feature times a_j[n] = (W @ w_j)[n] =
+    sum_m W[n, m] w_j[m], the skinning weight the vertex gives to the joints whose 1-ring
+    holds n. As in the paper the result is a plain product, neither clamped nor normalised:
+    a_j[n] lies in [0, 1] for weights that sum to 1, since each w_j[m] counts at most once.
+    """
+    check_shape("features", features, (-1, -1), "Pass per-joint features (..., J, C).")
+    J = features.shape[-2]
+    check_shape("weights", weights, (-1, J), f"Pass skinning weights (V, {J}).")
+    check_shape("W", W, (J, J), "Build it with joint_association_matrix(parents).")
+    if weights.dim() != 2:
+        raise ValueError(f"weights must be (V, J), got {tuple(weights.shape)}.")
+    a = weights.to(features) @ W.to(features).T  # (V, J): row j is W @ w_j
+    return a[:, :, None] * features[..., None, :, :]
+
+
+def height_derivatives(H: torch.Tensor) -> torch.Tensor:
+    """Eq. (1): dH_k = H_k - H_{k-1}.
+
+    H: (..., T, M) signed heights of T consecutive frames, metres, T >= 2.
+    Returns (..., T-1, M), metres per frame.
+    """
+    check_shape("H", H, (-1, -1), "Pass heights as (..., T, M) metres.")
+    if H.shape[-2] < 2:
+        raise ValueError(f"H must hold at least 2 frames along dim -2, got {H.shape[-2]}.")
+    return H[..., 1:, :] - H[..., :-1, :]
+
+
+def g_transform(x: torch.Tensor, alpha: float = G_ALPHA, beta: float = G_BETA) -> torch.Tensor:
+    """g(x) = sign(x) ln(alpha |x| + 1) beta (Sec. 3.2), elementwise.
+
+    x: any shape, metres (height differences). Odd, increasing, g(0) = 0, slope alpha beta
+    at 0: with the defaults 1 mm -> 0.17, 1 cm -> 0.60, 5 cm -> 0.98.
+    """
+    return torch.sign(x) * torch.log1p(alpha * x.abs()) * beta
+
+
+def scale_heights(H: torch.Tensor) -> torch.Tensor:
+    """The current heights as fed to the encoder: HEIGHT_SCALE * H (authors' code).
+
+    H: any shape, metres. Only the differences go through g; H_t itself is scaled linearly.
+    """
+    return HEIGHT_SCALE * H
+
+
+def pose_channels(num_joints: int, history: int, with_derivatives: bool = True) -> int:
+    """Number of channels returned by `pose_features`.
+
+    4 J for L(p_{t+1}), plus, with derivatives, T (4 (J - 1) + 4 + 3): the localized
+    derivatives of the J - 1 non-root joints and the root's rotation and translation.
+    """
+    if not with_derivatives:
+        return 4 * num_joints
+    return 4 * num_joints + history * (4 * (num_joints - 1) + 7)
+
+
+def pose_features(
+    quats: torch.Tensor,
+    root_trans: torch.Tensor,
+    weights: torch.Tensor,
+    W: torch.Tensor,
+    with_derivatives: bool = True,
+) -> torch.Tensor:
+    """Per-vertex pose inputs: L(p_{t+1}) and {L(dp_k)}, the root's derivative un-localized.
+
+    quats: (..., T+1, J, 4) unit local joint rotations p_{t-T+1} ... p_{t+1}, joint 0 the
+        root (its rotation is the body's global orientation).
+    root_trans: (..., T+1, 3) root translations, metres.
+    weights: (V, J) skinning weights. W: (J, J) association matrix.
+    with_derivatives: False gives the Pose baseline (only L(p_{t+1}); needs T >= 0),
+        True adds the derivatives (needs T >= 1).
+
+    Returns (..., V, C) with C = pose_channels(J, T, with_derivatives), channels in order:
+    L(p_{t+1}) as (J, 4) quaternion components; then for k = t-T+2 ... t+1, oldest first,
+    L(dp_k) of joints 1 ... J-1 as (J-1, 4), the root's dp_k (4) and the root velocity (3),
+    the last 7 the same for every vertex (the paper keeps the root's derivative global).
+    """
+    check_shape("quats", quats, (-1, -1, 4), "Pass poses as (..., T+1, J, 4) quaternions.")
+    check_shape("root_trans", root_trans, (-1, 3), "Pass (..., T+1, 3) metres.")
+    if root_trans.shape[:-1] != quats.shape[:-2]:
+        raise ValueError(
+            f"root_trans must be (..., T+1, 3) with the batch and frames of quats "
+            f"{tuple(quats.shape[:-2])}, got {tuple(root_trans.shape)}."
+        )
+    _check_unit("quats", quats)
+    p_next = quat_normalize(quats[..., -1, :, :])
+    feats = [localize_pose(p_next, weights, W).flatten(-2)]  # (..., V, 4J); checks weights, W
+    V = weights.shape[0]
+    if with_derivatives:
+        dp = pose_derivatives(quats)  # (..., T, J, 4)
+        # The root's localized column is replaced by its global derivative (below); the
+        # other joints keep the coefficients of Eq. (2), root weight included.
+        local = localize_pose(dp, weights, W)[..., 1:, :]  # (..., T, V, J-1, 4)
+        local = local.movedim(-4, -3).flatten(-2)  # (..., V, T, (J-1) 4)
+        root = torch.cat((dp[..., 0, :], root_velocity(root_trans)), dim=-1)  # (..., T, 7)
+        root = root[..., None, :, :].expand(*root.shape[:-2], V, *root.shape[-2:])
+        feats.append(torch.cat((local, root), dim=-1).flatten(-2))  # (..., V, T C_k)
+    return torch.cat(feats, dim=-1)
+
+
+def height_channels(history: int, with_derivatives: bool = True) -> int:
+    """Number of channels returned by `height_features`: 1 + (T - 1) with derivatives."""
+    return 1 + (history - 1 if with_derivatives else 0)
+
+
+def height_features(H: torch.Tensor, with_derivatives: bool = True) -> torch.Tensor:
+    """Per-vertex height inputs: [20 H_t, g(dH_k) for k = t-T+2 ... t, oldest first].
+
+    H: (..., T, M) signed heights H_{t-T+1} ... H_t, metres, T >= 1 (T >= 2 with
+    derivatives). Returns (..., M, height_channels(T, with_derivatives)).
+    """
+    check_shape("H", H, (-1, -1), "Pass heights as (..., T, M) metres.")
+    feats = [scale_heights(H[..., -1, :])[..., None]]
+    if with_derivatives:
+        feats.append(g_transform(height_derivatives(H)).movedim(-2, -1))
+    return torch.cat(feats, dim=-1)
+
+
+def vertex_input_channels(
+    num_joints: int,
+    history: int,
+    with_heights: bool = True,
+    with_pose_derivatives: bool = True,
+    with_height_derivatives: bool = True,
+) -> int:
+    """Number of channels returned by `vertex_inputs` with the same switches."""
+    c = pose_channels(num_joints, history, with_pose_derivatives)
+    if with_heights:
+        c += height_channels(history, with_height_derivatives)
+    return c
+
+
+def vertex_inputs(
+    quats: torch.Tensor,
+    root_trans: torch.Tensor,
+    weights: torch.Tensor,
+    W: torch.Tensor,
+    H: torch.Tensor | None = None,
+    with_pose_derivatives: bool = True,
+    with_height_derivatives: bool = True,
+) -> torch.Tensor:
+    """All per-vertex encoder inputs of Sec. 3.2, ready to be splatted into the UV map.
+
+    quats: (..., T+1, J, 4), root_trans: (..., T+1, 3), weights: (V, J), W: (J, J), as in
+    `pose_features`. H: (..., T, M) heights with M = V, or None for the pose-only
+    baselines. Returns (..., V, C), C = vertex_input_channels(J, T, H is not None, ...):
+    [20 H_t, g(dH_k)...] when H is given, then the pose channels of `pose_features`.
+    Table 1 configurations: Pose = (H=None, with_pose_derivatives=False); Pose+dPose =
+    (H=None); the full model = defaults.
+    """
+    pose = pose_features(quats, root_trans, weights, W, with_pose_derivatives)
+    if H is None:
+        return pose
+    check_shape("H", H, (-1, -1), "Pass heights as (..., T, M) metres, or None.")
+    want = (*quats.shape[:-3], quats.shape[-3] - 1, weights.shape[0])
+    if tuple(H.shape) != want:
+        raise ValueError(
+            f"H must be (..., T, M) = {want}: the frames before the T+1 poses, one height "
+            f"per vertex; got {tuple(H.shape)}."
+        )
+    return torch.cat((height_features(H, with_height_derivatives), pose), dim=-1)
+
+
+# ------------------------------------------------------------ the encoder of Sec. 3.2
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Switches and sizes of `DynamicFeatureEncoder`; the defaults are the paper's full model.
+
+    history: T, frames of height history; the encoder takes T heights and T + 1 poses.
+    with_heights: feed the heights (20 H_t); False for the pose-only baselines of Table 1.
+    with_pose_derivatives: feed {L(dp_k)} besides L(p_{t+1}).
+    with_height_derivatives: feed {g(dH_k)} besides 20 H_t (ignored without heights).
+    uv_resolution: R of the UV map, divisible by 2^unet_depth (paper: 256).
+    unet_depth, unet_width: the UNet's down levels and full-resolution width (`UNetConfig`).
+    feature_channels: C, the channels of Z (paper: 64).
+    """
+
+    history: int = 3
+    with_heights: bool = True
+    with_pose_derivatives: bool = True
+    with_height_derivatives: bool = True
+    uv_resolution: int = 256
+    unet_depth: int = 4
+    unet_width: int = 64
+    feature_channels: int = 64
+
+    def __post_init__(self):
+        need = 2 if self.with_heights and self.with_height_derivatives else 1
+        if self.history < need:
+            raise ValueError(
+                f"EncoderConfig.history must be >= {need} for these inputs (a derivative "
+                f"needs two frames), got {self.history}."
+            )
+        if self.uv_resolution % 2**self.unet_depth:
+            raise ValueError(
+                f"EncoderConfig.uv_resolution ({self.uv_resolution}) must be divisible by "
+                f"2^unet_depth = {2**self.unet_depth}."
+            )
+
+    @property
+    def in_channels(self) -> int:
+        """Channels of the splatted input map (`vertex_input_channels`, 24 joints)."""
+        return vertex_input_channels(
+            24,
+            self.history,
+            self.with_heights,
+            self.with_pose_derivatives,
+            self.with_height_derivatives,
+        )
+
+
+# Table 1 of the paper as configurations of one encoder: Pose feeds only L(p_{t+1}),
+# Pose+dPose adds the pose derivatives, Ours (AutoAvatar) adds the heights and theirs.
+ENCODER_VARIANTS: dict[str, dict] = {
+    "Pose": dict(with_heights=False, with_pose_derivatives=False),
+    "Pose+dPose": dict(with_heights=False),
+    "Ours": {},
+}
+# The paper's size (Sec. 4), and one that trains on a laptop CPU.
+ENCODER_SIZES: dict[str, dict] = {
+    "paper": dict(uv_resolution=256, unet_depth=4, unet_width=64),
+    "tutorial": dict(uv_resolution=128, unet_depth=3, unet_width=16),
+}
+
+
+def encoder_config(variant: str = "Ours", size: str = "tutorial", **overrides) -> EncoderConfig:
+    """The EncoderConfig of a Table 1 variant (ENCODER_VARIANTS) at a size (ENCODER_SIZES).
+
+    overrides: any EncoderConfig field, e.g. ``uv_resolution=64`` for a quick run.
+    """
+    if variant not in ENCODER_VARIANTS:
+        raise ValueError(f"variant must be one of {list(ENCODER_VARIANTS)}, got {variant!r}.")
+    if size not in ENCODER_SIZES:
+        raise ValueError(f"size must be one of {list(ENCODER_SIZES)}, got {size!r}.")
+    return replace(EncoderConfig(**ENCODER_SIZES[size], **ENCODER_VARIANTS[variant]), **overrides)
+
+
+class DynamicFeatureEncoder(nn.Module):
+    """Sec. 3.2: T heights and T + 1 poses -> per-vertex dynamic features Z_{t+1} (V x C).
+
+    config: EncoderConfig. template: the body (`data_synth.body.Template`: its skinning
+    ``weights`` (V, J) and UV atlas ``uv``, ``uv_faces``, ``uv_to_vert``). parents: the J
+    joints' parents (`data_synth.skeleton.PARENTS`), for W of Eq. (2).
+
+    Attributes: ``uv`` (the template's UVRasterizer at config.uv_resolution), ``unet``,
+    ``weights`` and ``W`` (buffers).
+    """
+
+    def __init__(self, config: EncoderConfig, template, parents: Sequence[int]):
+        super().__init__()
+        self.config = config
+        W = joint_association_matrix(parents)
+        check_shape("template.weights", template.weights, (-1, W.shape[0]))
+        if W.shape[0] != 24:
+            raise ValueError(f"parents must describe the 24 joints of the body, got {len(W)}.")
+        self.register_buffer("weights", template.weights.detach().float().clone())
+        self.register_buffer("W", W)
+        self.uv = UVRasterizer.from_template(template, config.uv_resolution)
+        self.unet = UNet(
+            UNetConfig(
+                in_channels=config.in_channels,
+                out_channels=config.feature_channels,
+                depth=config.unet_depth,
+                width=config.unet_width,
+            )
+        )
+
+    def vertex_inputs(
+        self, H: torch.Tensor | None, quats: torch.Tensor, root_trans: torch.Tensor
+    ) -> torch.Tensor:
+        """The per-vertex input channels (`vertex_inputs`) for this configuration.
+
+        Arguments as in `forward`. Returns (..., V, config.in_channels) float32.
+        """
+        cfg = self.config
+        if cfg.with_heights and H is None:
+            raise ValueError(
+                "H is None, but this encoder was configured with heights: pass the T signed "
+                "heights (..., T, V) in metres, or build it with with_heights=False."
+            )
+        if not cfg.with_heights and H is not None:
+            raise ValueError(
+                "this encoder was configured without heights (a pose-only baseline): pass H=None."
+            )
+        check_shape(
+            "quats", quats, (cfg.history + 1, 24, 4), "Pass the T + 1 poses p_{t-T+1..t+1}."
+        )
+        check_shape("root_trans", root_trans, (cfg.history + 1, 3), "Pass (..., T + 1, 3) metres.")
+        return vertex_inputs(
+            quats.float(),
+            root_trans.float(),
+            self.weights,
+            self.W,
+            None if H is None else H.float(),
+            with_pose_derivatives=cfg.with_pose_derivatives,
+            with_height_derivatives=cfg.with_height_derivatives,
+        )
+
+    def forward(
+        self, H: torch.Tensor | None, quats: torch.Tensor, root_trans: torch.Tensor
+    ) -> torch.Tensor:
+        """Z_{t+1} from the history.
+
+        H: (..., T, V) signed heights H_{t-T+1} ... H_t, metres, or None when
+            config.with_heights is False.
+        quats: (..., T+1, 24, 4) unit local joint rotations p_{t-T+1} ... p_{t+1}.
+        root_trans: (..., T+1, 3) root translations, metres.
+        Returns Z (..., V, C) float32 in (-1, 1), C = config.feature_channels; all zero
+        before training (the UNet's zero-initialised head).
+        """
+        x = self.vertex_inputs(H, quats, root_trans)  # (..., V, C_in)
+        x_uv = self.uv.splat(x)  # (..., C_in, R, R), Sec. 3.2: "map ... to UV space"
+        R = self.config.uv_resolution
+        z_uv = self.unet(x_uv.reshape(-1, x_uv.shape[-3], R, R))  # Z_uv
+        return self.uv.resample(z_uv).reshape(*x.shape[:-1], self.config.feature_channels)

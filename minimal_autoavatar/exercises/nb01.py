@@ -1,0 +1,3 @@
+"""Checks for notebook 01."""
+
+__all__: list[str] = []
