@@ -27,9 +27,9 @@ import dataclasses
 import hashlib
 import io
 import json
+import multiprocessing
 import os
 import time
-import multiprocessing
 import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -40,6 +40,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from minimal_autoavatar.observer import H_MAX, H_MIN, signed_heights_from_mesh
+
 from .body import Template, build_template, pose_template
 from .fits import fit_poses
 from .motions import MOTION_NAMES, make_motion
@@ -49,7 +51,6 @@ from .subjects import SUBJECTS, get_subject, personal_offsets
 
 FORMAT_VERSION = 1
 DATA_ENV = "AUTOAVATAR_DATA"
-H_MIN, H_MAX = -0.02, 0.08  # paper Sec. 3.1: the signed-height search range, metres
 _REPO = Path(__file__).resolve().parent.parent
 
 
@@ -138,7 +139,7 @@ def generator_version() -> str:
     """sha256 of the world's source code: data built by other code is stale."""
     h = hashlib.sha256()
     for path in sorted(Path(__file__).parent.glob("*.py")):
-        if path.name not in ("__main__.py",):
+        if path.name not in ("__main__.py", "stats.py"):  # these write no data
             h.update(path.name.encode() + b"\0" + path.read_bytes())
     return h.hexdigest()[:16]
 
@@ -212,8 +213,6 @@ def true_surface_from(template: Template, offsets: torch.Tensor, quats, trans, d
 
 def generate_sequence(config: DatasetConfig, subject: str, motion: str, progress=None) -> dict:
     """All stored arrays of one sequence (numpy, float32 unless noted)."""
-    from minimal_autoavatar.observer import signed_heights_from_mesh
-
     subj = get_subject(subject)
     template = build_template(subj, config.template_size)
     offsets = personal_offsets(template, subj)

@@ -147,7 +147,9 @@ def animate(
         meshes.append(mesh)
     pl.link_views()
     path = str(path)
-    writer = imageio.get_writer(path, fps=fps, **({"loop": 0} if path.endswith(".gif") else {}))
+    # GIF frame times are given in milliseconds, video frame rates in frames per second
+    timing = {"duration": 1000.0 / fps, "loop": 0} if path.endswith(".gif") else {"fps": fps}
+    writer = imageio.get_writer(path, **timing)
     for t in tqdm(range(0, n, stride), desc="rendering", leave=False):
         for i, mesh in enumerate(meshes):
             mesh.points = np.asarray(sequences[i][t], dtype=np.float32)

@@ -1,0 +1,107 @@
+"""benchmarks/observer_vs_grid.py: right on a shape whose heights are known, and runs end to
+end at a tiny size (the notebook 01 cost table and the full benchmark use the same code)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+ROOT = Path(__file__).resolve().parent.parent
+_spec = importlib.util.spec_from_file_location(
+    "observer_vs_grid", ROOT / "benchmarks" / "observer_vs_grid.py"
+)
+bench = importlib.util.module_from_spec(_spec)
+sys.modules["observer_vs_grid"] = bench  # dataclasses look their module up
+_spec.loader.exec_module(bench)
+
+
+def _sphere_frame(n: int = 300, radius: float = 0.31) -> bench.Frame:
+    """Observer points on a sphere of 0.30 m inside a true sphere of ``radius``: h = r - 0.30."""
+    g = torch.Generator().manual_seed(0)
+    normals = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    verts = 0.30 * normals
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=radius)
+    return bench.Frame(
+        verts=verts,
+        normals=normals,
+        faces=torch.from_numpy(mesh.faces.astype(np.int64)),
+        true_verts=torch.from_numpy(mesh.vertices).float(),
+        anchors=verts[:64].contiguous(),
+        anchor_normals=normals[:64].contiguous(),
+        gt_heights=torch.full((n,), radius - 0.30),
+        size="sphere",
+        frame=0,
+    )
+
+
+@pytest.fixture(scope="module")
+def tiny_frame():
+    return bench.make_frame("tiny")
+
+
+def test_grid_axes_are_isotropic_and_cover_the_box():
+    lo, hi = np.array([-0.3, 0.0, -0.1]), np.array([0.3, 1.8, 0.2])
+    axes = bench.grid_axes(lo, hi, 64)
+    steps = [np.diff(a) for a in axes]
+    assert len(axes[1]) == 64
+    assert np.allclose(np.concatenate(steps), steps[1][0])
+    assert all(a[0] == lo[i] and a[-1] >= hi[i] - 1e-12 for i, a in enumerate(axes))
+
+
+def test_routes_on_a_sphere():
+    frame = _sphere_frame()
+    sdf = lambda x: x.norm(dim=-1) - 0.31  # noqa: E731
+    h, _ = bench.observer_route(sdf, frame)
+    assert (h - 0.01).abs().max() < 1e-5
+    h_grid, info = bench.grid_route(sdf, frame, 48)
+    assert max(info["grid_shape"]) == 48 and min(info["grid_shape"]) > 40
+    # marching cubes cuts chords: the mesh lies inside the sphere by a fraction of a voxel
+    err = (h_grid - 0.01).abs()
+    assert err.max() < 0.2 * info["voxel_m"] and float(err.mean()) > 1e-5
+
+
+def test_decoder_cost_leaves_the_field_unchanged():
+    frame = _sphere_frame()
+    surface = bench.SurfaceSDF(frame.true_verts.numpy(), frame.faces.numpy())
+    decoder = bench.DecoderCost(frame.anchors, frame.anchor_normals)
+    sdf = bench.DecoderCostSDF(surface, decoder, chunk=100)
+    x = torch.randn(250, 3, generator=torch.Generator().manual_seed(1)) * 0.3
+    with torch.no_grad():
+        out = decoder(x)
+    assert out.shape == (250,) and bool(torch.isfinite(out).all()) and float(out.std()) > 0
+    assert torch.equal(sdf(x), surface(x))
+    assert sdf.evaluations == 250
+    assert (surface(x) - (x.norm(dim=-1) - 0.31)).abs().max() < 2e-3  # near a true distance
+    again = bench.DecoderCost(frame.anchors, frame.anchor_normals)
+    with torch.no_grad():
+        assert torch.equal(again(x), out)  # the seed fixes every weight
+
+
+def test_run_tiny_in_process(tiny_frame):
+    r = bench.run("tiny", grids=(8,), repeats=1, progress=False, isolate=False)
+    routes = {x["route"]: x for x in r["routes"]}
+    assert list(routes) == ["observer", "grid 8", "observer, cheap SDF"]
+    m = tiny_frame.verts.shape[0]
+    assert routes["observer"]["evaluations"] == 9 * m
+    assert routes["grid 8"]["evaluations"] == np.prod(routes["grid 8"]["info"]["grid_shape"])
+    assert routes["observer"]["err_p95_m"] < 5e-4
+    assert routes["grid 8"]["err_mean_m"] > routes["observer"]["err_mean_m"]
+    assert np.array_equal(r["gt_heights"], tiny_frame.gt_heights.numpy())
+    table = bench.format_table(r)
+    assert "grid 8 / observer" in table and "one process" in table
+
+
+def test_route_in_its_own_process(tiny_frame, tmp_path):
+    path = tmp_path / "frame.npz"
+    tiny_frame.save(path)
+    r = bench._run_isolated(bench.OBSERVER_CHEAP, path, 1, 60.0, tmp_path, None)
+    assert r["evaluations"] == 9 * tiny_frame.verts.shape[0] and r["runs"] == 1
+    assert r["heights"].shape == (tiny_frame.verts.shape[0],)
+    if sys.platform.startswith("linux"):
+        assert r["peak_bytes"] is not None and r["peak_exact"]
