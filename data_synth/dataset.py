@@ -303,10 +303,15 @@ def build(preset: str = "tutorial", root: str | Path | None = None, quiet: bool 
     # Sequences are independent: one process per core, each single-threaded (BLAS and
     # torch threads would only compete for the same cores). Small builds stay in-process.
     workers = 1 if total < 1000 else min(len(jobs), os.cpu_count() or 1)
+    threads = torch.get_num_threads()
     with tqdm(total=total, desc=f"building {preset}", unit="frame", disable=quiet) as bar:
         if workers == 1:
-            for subject, motion in jobs:
-                _write_sequence(folder, config, subject, motion, bar)
+            torch.set_num_threads(1)  # small per-frame tensors: threads only add overhead
+            try:
+                for subject, motion in jobs:
+                    _write_sequence(folder, config, subject, motion, bar)
+            finally:
+                torch.set_num_threads(threads)
         else:
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(workers, ctx, initializer=_single_threaded) as pool:

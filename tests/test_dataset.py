@@ -164,8 +164,8 @@ def test_cli_info_and_export(built, tmp_path, capsys):
     assert cli(["--root", str(built), "info"]) == 0
     out = capsys.readouterr().out
     assert "tiny" in out and ", ok" in out and "not built" in out
-    assert cli(["export", "--root", str(built), "--preset", "tiny", "--subject", "A",
-                "--motion", "jumping_jacks", "--frame", "5", "--out", str(tmp_path)]) == 0  # fmt: skip
+    args = ["export", "--root", str(built), "--preset", "tiny", "--subject", "A"]
+    assert cli([*args, "--motion", "jumping_jacks", "--frame", "5", "--out", str(tmp_path)]) == 0
     scan = trimesh.load(tmp_path / "A_jumping_jacks_0005_scan.ply", process=False)
     true = trimesh.load(tmp_path / "A_jumping_jacks_0005_true.obj", process=False)
     assert len(scan.vertices) > 500
