@@ -51,10 +51,12 @@ def _export(args) -> int:
     scan = ds.scan(args.subject, args.motion, args.frame)
     scan_to_trimesh(scan).export(out / f"{stem}_scan.ply")
     true = ds.true_surface(args.subject, args.motion)[args.frame]
-    template_to_trimesh(template, true).export(out / f"{stem}_true.obj")
     fit, _ = ds.fitted_body(args.subject, args.motion)
-    template_to_trimesh(template, fit[args.frame]).export(out / f"{stem}_fit.obj")
-    template_to_trimesh(template).export(out / f"{args.subject}_template.obj")
+    # each OBJ names its own material file, so exports in one folder do not overwrite
+    for name, verts in ((f"{stem}_true", true), (f"{stem}_fit", fit[args.frame]),
+                        (f"{args.subject}_template", None)):  # fmt: skip
+        mesh = template_to_trimesh(template, verts)
+        mesh.export(out / f"{name}.obj", mtl_name=f"{name}.mtl")
     for p in sorted(out.glob(f"{stem}_*")) + [out / f"{args.subject}_template.obj"]:
         print(f"wrote {p}")
     return 0

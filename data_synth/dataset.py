@@ -92,10 +92,10 @@ PRESETS: dict[str, DatasetConfig] = {
         template_size="tiny",
         subjects=("A", "B"),
         motions=("chicken_wings", "running_on_spot", "jumping_jacks", "one_leg_jump"),
-        n_frames=30,
+        n_frames=36,
         n_surface_samples=1500,
         scanner=ScannerConfig(image_size=(64, 48)),
-        ramp_s=0.1,
+        ramp_s=0.25,
         extrapolation_motion=(("A", "one_leg_jump"), ("B", "one_leg_jump")),
     ),
     # the notebooks and the shipped tutorial model
@@ -296,6 +296,7 @@ def build(preset: str = "tutorial", root: str | Path | None = None, quiet: bool 
     manifest_path = folder / "manifest.json"
     manifest_path.unlink(missing_ok=True)  # incomplete until the new manifest is written
     t0 = time.perf_counter()
+    generator = generator_version()  # of the code that runs now, not of later edits
     jobs = [(s, m) for s in config.subjects for m in config.motions]
     for subject in config.subjects:
         (folder / subject).mkdir(exist_ok=True)
@@ -327,7 +328,7 @@ def build(preset: str = "tutorial", root: str | Path | None = None, quiet: bool 
         "format_version": FORMAT_VERSION,
         "preset": preset,
         "seed": config.seed,
-        "generator": generator_version(),
+        "generator": generator,
         "config": config.to_json(),
         "files": files,
     }

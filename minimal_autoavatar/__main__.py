@@ -49,9 +49,10 @@ def demo(out: Path, preset: str | None = None) -> int:
         out / f"{subject}_{motion}.gif",
         fps=20,
         scalars=[dyn, None],
+        scalar_title="dynamic offset (mm)",
         clim=(-20, 20),
         stride=3,
-        titles=["true surface: dynamic offset (mm)", "fitted template"],
+        titles=["true surface", "fitted template"],
     )
     print(f"      wrote {path}")
     print(f"done in {time.perf_counter() - t0:.0f} s.")

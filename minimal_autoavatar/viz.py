@@ -108,6 +108,7 @@ def animate(
     titles=None,
     window_size=(480, 480),
     stride: int = 1,
+    scalar_title: str = "",
 ):
     """Write a GIF (or MP4, by the suffix) of one or more mesh sequences side by side.
 
@@ -115,6 +116,8 @@ def animate(
     faces: (F, 3) triangles, or a list of them (one per sequence).
     scalars: optional list of (N, V) per-vertex values to colour by, with ``clim``.
     stride: keep every ``stride``-th frame (a 60 fps sequence at stride 3 plays at 20 fps).
+    scalar_title: the colour bar's title, e.g. ``"offset (mm)"``.
+    The camera frames the whole sequence (all frames), so raised arms and hops stay in view.
     Returns the path. Renders off screen, so it works headless.
     """
     import imageio.v2 as imageio
@@ -123,6 +126,7 @@ def animate(
     from tqdm.auto import tqdm
 
     setup()
+    name = scalar_title or "value"
     if not isinstance(sequences, list | tuple):
         sequences = [sequences]
     faces_list = faces if isinstance(faces, list | tuple) else [faces] * len(sequences)
@@ -135,15 +139,21 @@ def animate(
         mesh = polydata(seq[0], fc)
         kw = dict(color="#d9b38c", smooth_shading=True)
         if scalars is not None and scalars[i] is not None:
-            mesh.point_data["s"] = np.asarray(scalars[i][0])
+            mesh.point_data[name] = np.asarray(scalars[i][0])
             kw = dict(
-                scalars="s", clim=clim, cmap=cmap, smooth_shading=True, show_scalar_bar=i == 0
+                scalars=name,
+                clim=clim,
+                cmap=cmap,
+                smooth_shading=True,
+                show_scalar_bar=i == 0,
             )
         pl.add_mesh(mesh, **kw)
         if titles:
             pl.add_text(titles[i], font_size=10)
         pl.camera_position = "xy"
-        pl.camera.zoom(1.3)
+        lo = np.asarray(seq).reshape(-1, 3).min(0)
+        hi = np.asarray(seq).reshape(-1, 3).max(0)
+        pl.reset_camera(bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]))
         meshes.append(mesh)
     pl.link_views()
     path = str(path)
@@ -154,7 +164,7 @@ def animate(
         for i, mesh in enumerate(meshes):
             mesh.points = np.asarray(sequences[i][t], dtype=np.float32)
             if scalars is not None and scalars[i] is not None:
-                mesh.point_data["s"] = np.asarray(scalars[i][t])
+                mesh.point_data[name] = np.asarray(scalars[i][t])
         pl.render()
         writer.append_data(pl.screenshot(return_img=True))
     writer.close()

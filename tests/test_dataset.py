@@ -93,7 +93,7 @@ def test_missing_dataset_is_built_on_first_use(built, tmp_path, capsys):
     (root / "tiny" / "B" / "chicken_wings.npz").unlink()
     ds = D.Dataset("tiny", root)
     assert "building it now" in capsys.readouterr().out
-    assert D.verify("tiny", root) == [] and ds.sequence("B", "chicken_wings").n_frames == 30
+    assert D.verify("tiny", root) == [] and ds.sequence("B", "chicken_wings").n_frames == 36
 
 
 def test_splits_follow_the_paper():
