@@ -21,9 +21,8 @@ NOT_YET = (
 
 
 def demo(out: Path, preset: str | None = None) -> int:
-    from data_synth.stats import dynamics_table
-
     from data_synth.dataset import Dataset
+    from data_synth.stats import dynamics_table
 
     from . import viz
 

@@ -154,6 +154,7 @@ def animate(
         lo = np.asarray(seq).reshape(-1, 3).min(0)
         hi = np.asarray(seq).reshape(-1, 3).max(0)
         pl.reset_camera(bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]))
+        pl.camera.zoom(0.92)  # a margin around the extremes
         meshes.append(mesh)
     pl.link_views()
     path = str(path)
