@@ -105,3 +105,33 @@ def test_route_in_its_own_process(tiny_frame, tmp_path):
     assert r["heights"].shape == (tiny_frame.verts.shape[0],)
     if sys.platform.startswith("linux"):
         assert r["peak_bytes"] is not None and r["peak_exact"]
+
+
+def test_scan_heights_match_sdf_heights_on_a_synthetic_frame(tiny_frame):
+    """The two routes to signed heights agree on one frame of the world: the SDF path on
+    (a field of) the true surface, and the mesh path on that frame's raw scan, which is
+    how stage-1 ground truth is measured. Observer points are the template posed with the
+    fitted pose, as in the dataset. Rays through holes give h_min and are left out."""
+    from data_synth.body import build_template, pose_template
+    from data_synth.fits import fit_poses
+    from data_synth.motions import make_motion
+    from data_synth.scanner import ScannerConfig, scan_mesh
+    from minimal_autoavatar.observer import H_MIN, signed_heights, signed_heights_from_mesh
+
+    f = tiny_frame
+    motion = make_motion(bench.MOTION, bench.N_FRAMES, seed=0)
+    fit_q, fit_t = fit_poses(motion.local_quats, motion.root_trans, 0)
+    verts, normals = pose_template(build_template("A", "tiny"), fit_q[f.frame], fit_t[f.frame])
+    h_sdf = signed_heights(bench.SurfaceSDF(f.true_verts, f.faces), verts, normals)
+    h_true = signed_heights_from_mesh(f.true_verts, f.faces, verts, normals)
+    assert (h_sdf - h_true).abs().median() < 1e-4  # both find the true surface's crossings
+    scan = scan_mesh(
+        f.true_verts.numpy(), f.faces.numpy(), ScannerConfig(), np.random.default_rng(0)
+    )
+    h_scan = signed_heights_from_mesh(scan.points, scan.faces, verts, normals)
+    seen = (h_scan > H_MIN + 1e-4) & (h_sdf > H_MIN + 1e-4)
+    assert seen.float().mean() > 0.8
+    # Measured 1.3 mm: the depth noise (2 mm along the rays), the first of several
+    # overlapping camera sheets being taken (an inward bias of about 1 mm) and depth-map
+    # chords cutting the corners of the true mesh.
+    assert (h_scan - h_sdf)[seen].abs().median() < 1.5e-3
