@@ -1,3 +1,0 @@
-"""Checks for notebook 05."""
-
-__all__: list[str] = []
