@@ -1,6 +1,6 @@
 """Command line of the procedural world.
 
-python -m data_synth build --preset tutorial [--root DIR]
+python -m data_synth build --preset tutorial [--root DIR] [--if-needed]
 python -m data_synth info [--root DIR]
 python -m data_synth stats --preset tutorial [--root DIR]
 python -m data_synth export --preset tiny --subject A --motion jumping_jacks --frame 10 --out DIR
@@ -72,6 +72,11 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     b = sub.add_parser("build", help="generate a preset's dataset")
     b.add_argument("--preset", default="tutorial", choices=sorted(dataset.PRESETS))
+    b.add_argument(
+        "--if-needed",
+        action="store_true",
+        help="only when the files on disk are missing, stale or corrupt (checks the manifest)",
+    )
     sub.add_parser("info", help="what is on disk, and whether it is usable")
     s = sub.add_parser("stats", help="measured scan noise, holes and dynamics of a preset")
     s.add_argument("--preset", default="tutorial", choices=sorted(dataset.PRESETS))
@@ -88,7 +93,11 @@ def main(argv: list[str] | None = None) -> int:
     root = Path(args.root) if args.root else dataset.default_root()
 
     if args.command == "build":
-        dataset.build(args.preset, root)
+        problems = dataset.verify(args.preset, root) if args.if_needed else ["asked to build"]
+        if problems:
+            dataset.build(args.preset, root)
+        else:
+            print(f"{args.preset}: up to date at {root / args.preset} (manifest verified)")
         return 0
     if args.command == "info":
         return _info(root)

@@ -23,6 +23,7 @@ the ``root`` argument, ``$AUTOAVATAR_DATA``, ``data/`` in a source checkout,
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -135,12 +136,20 @@ def default_root() -> Path:
     return Path.home() / ".cache" / "minimal-autoavatar"
 
 
+# The modules of the method that the world's data depend on: the geometry and the ray
+# casting of the ground-truth heights.
+_SHARED_SOURCES = ("geometry.py", "observer.py")
+
+
 def generator_version() -> str:
-    """sha256 of the world's source code: data built by other code is stale."""
+    """sha256 of the world's source code (with the two modules of `minimal_autoavatar` it
+    uses): data built by other code is stale."""
     h = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob("*.py")):
-        if path.name not in ("__main__.py", "stats.py"):  # these write no data
-            h.update(path.name.encode() + b"\0" + path.read_bytes())
+    here = Path(__file__).parent
+    sources = [p for p in sorted(here.glob("*.py")) if p.name not in ("__main__.py", "stats.py")]
+    sources += [here.parent / "minimal_autoavatar" / name for name in _SHARED_SOURCES]
+    for path in sources:  # __main__.py and stats.py write no data
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -211,10 +220,27 @@ def true_surface_from(template: Template, offsets: torch.Tensor, quats, trans, d
     return verts + dynamic[..., None] * normals
 
 
-def generate_sequence(config: DatasetConfig, subject: str, motion: str, progress=None) -> dict:
-    """All stored arrays of one sequence (numpy, float32 unless noted)."""
+def generate_sequence(
+    config: DatasetConfig,
+    subject: str,
+    motion: str,
+    progress=None,
+    template: Template | None = None,
+) -> dict:
+    """All stored arrays of one sequence (numpy, float32 unless noted).
+
+    template: the subject's template at ``config.template_size`` if the caller already has
+    it (a build's worker gets it from the one that built it); built (or taken from the
+    cache) here otherwise. The result does not depend on where it was built.
+    """
     subj = get_subject(subject)
-    template = build_template(subj, config.template_size)
+    if template is None:
+        template = build_template(subj, config.template_size)
+    elif (template.name, template.size) != (subj.name, config.template_size):
+        raise ValueError(
+            f"template is {template.name!r} at size {template.size!r}; this sequence needs "
+            f"{subj.name!r} at {config.template_size!r}."
+        )
     offsets = personal_offsets(template, subj)
     mot, fit_q, fit_t = _motion_and_fit(config, subject, motion)
     with torch.no_grad():
@@ -276,13 +302,47 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _single_threaded_children():
+    """Processes started inside get one BLAS / OpenMP thread each.
+
+    The thread pools of numpy's BLAS read these variables when the library loads, which in
+    a spawned worker happens while it unpickles its first task, before any initializer
+    runs: set in the worker they come too late, and every worker would run as many BLAS
+    threads as there are cores, fighting the other workers for them (about 2.7x slower).
+    A child copies the parent's environment when it starts, so they are set here, around
+    the pool, and restored afterwards.
+    """
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _single_threaded() -> None:
-    os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))
     torch.set_num_threads(1)
 
 
-def _write_sequence(folder: Path, config: DatasetConfig, subject: str, motion: str, bar=None):
-    _write_npz(folder / subject / f"{motion}.npz", generate_sequence(config, subject, motion, bar))
+def _write_sequence(
+    folder: Path,
+    config: DatasetConfig,
+    subject: str,
+    motion: str,
+    bar=None,
+    template: Template | None = None,
+):
+    arrays = generate_sequence(config, subject, motion, bar, template)
+    _write_npz(folder / subject / f"{motion}.npz", arrays)
 
 
 def build(preset: str = "tutorial", root: str | Path | None = None, quiet: bool = False) -> Path:
@@ -315,8 +375,28 @@ def build(preset: str = "tutorial", root: str | Path | None = None, quiet: bool 
                 torch.set_num_threads(threads)
         else:
             ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(workers, ctx, initializer=_single_threaded) as pool:
-                futures = [pool.submit(_write_sequence, folder, config, s, m) for s, m in jobs]
+            with (
+                _single_threaded_children(),
+                ProcessPoolExecutor(workers, ctx, initializer=_single_threaded) as pool,
+            ):
+                # Each template is built once, by one worker, in parallel with the others,
+                # and handed to every job of its subject (otherwise every worker builds
+                # every subject's template).
+                sizes = [config.template_size] * len(config.subjects)
+                templates = dict(
+                    zip(
+                        config.subjects,
+                        pool.map(build_template, config.subjects, sizes),
+                        strict=True,
+                    )
+                )
+                # Longest first (the cost of a frame grows with the template), so that the
+                # workers finish together; a stable sort keeps the order of equal jobs.
+                order = sorted(jobs, key=lambda job: -templates[job[0]].num_verts)
+                futures = [
+                    pool.submit(_write_sequence, folder, config, s, m, None, templates[s])
+                    for s, m in order
+                ]
                 for fut in as_completed(futures):
                     fut.result()
                     bar.update(config.n_frames)
@@ -384,8 +464,16 @@ def verify(preset: str, root: str | Path | None = None, check_hashes: bool = Tru
 
 
 def manifest_hash(preset: str, root: str | Path | None = None) -> str:
-    """sha256 of the manifest file: names the exact data a model was trained on."""
-    return _sha256(Path(root or default_root()) / preset / "manifest.json")[:16]
+    """Names the exact data a model was trained on: a sha256 of the manifest's format
+    version, configuration and per-file sha256, not of the code that wrote them (a faster
+    generator that writes the same bytes keeps trained models valid)."""
+    manifest = json.loads((Path(root or default_root()) / preset / "manifest.json").read_text())
+    content = {
+        "format_version": manifest["format_version"],
+        "config": manifest["config"],
+        "files": {rel: meta["sha256"] for rel, meta in manifest["files"].items()},
+    }
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 
 
 @dataclass

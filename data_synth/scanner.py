@@ -23,10 +23,17 @@ Frame: metres, +y up, +z the body's front (as in ``skeleton.py``). Angles in rad
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 import trimesh
+
+try:  # trimesh's ray casting backend, when it is installed (see _first_hits)
+    from embreex import rtcore_scene as _embree_scene
+    from embreex.mesh_construction import TriangleMesh as _EmbreeTriangles
+except ImportError:  # pragma: no cover - trimesh then casts rays in numpy
+    _embree_scene = _EmbreeTriangles = None
 
 __all__ = [
     "ScannerConfig",
@@ -320,6 +327,96 @@ def _triangulate(index, depth, config) -> np.ndarray:
     return np.concatenate(tris).astype(np.int32)
 
 
+def _coverage(verts, faces, origins, forward, right, up, offset, config) -> np.ndarray | None:
+    """(C, H, W) bool: the pixels whose ray may meet a triangle of the mesh; None if unknown.
+
+    Every point of a triangle in front of a camera projects into the bounding box of its
+    corners' projections, so a ray can only hit the triangles whose box (grown by one pixel
+    on every side, far more than the float32 error of the ray casting) holds its pixel. The
+    boxes are painted with a summed-area table. None when a vertex is not in front of every
+    camera (its projection is unbounded): then every ray is cast.
+    """
+    height, width = config.image_size
+    focal = (height / 2) / math.tan(config.fov_y / 2)
+    rel = verts[None] - origins[:, None]  # (C, V, 3)
+    depth = np.einsum("cvk,ck->cv", rel, forward)
+    if not (depth > 1e-6).all():
+        return None
+    # Continuous pixel coordinates of the vertices: pixel (i, j) looks at x = (j + 0.5 -
+    # width / 2 + offset_j) / focal, y = -(i + 0.5 - height / 2 + offset_i) / focal.
+    col = np.einsum("cvk,ck->cv", rel, right) / depth * focal + (width / 2 - 0.5 - offset[:, 1:2])
+    row = np.einsum("cvk,ck->cv", rel, up) / depth * -focal + (height / 2 - 0.5 - offset[:, 0:1])
+    tc, tr = col[:, faces], row[:, faces]  # (C, F, 3)
+    j0 = np.clip(np.floor(tc.min(axis=2)) - 1, 0, width).astype(np.int64)
+    j1 = np.clip(np.ceil(tc.max(axis=2)) + 2, 0, width).astype(np.int64)  # exclusive
+    i0 = np.clip(np.floor(tr.min(axis=2)) - 1, 0, height).astype(np.int64)
+    i1 = np.clip(np.ceil(tr.max(axis=2)) + 2, 0, height).astype(np.int64)
+    keep = (j0 < j1) & (i0 < i1)
+    cam = np.broadcast_to(np.arange(len(origins))[:, None], keep.shape)[keep]
+    j0, j1, i0, i1 = j0[keep], j1[keep], i0[keep], i1[keep]
+    # +1 at the box's top-left corner, -1 right of it and below it, +1 diagonally past it:
+    # the 2-D cumulative sum counts the boxes over each pixel.
+    stride = (height + 1) * (width + 1)
+    corner = np.concatenate(
+        (
+            cam * stride + i0 * (width + 1) + j0,
+            cam * stride + i0 * (width + 1) + j1,
+            cam * stride + i1 * (width + 1) + j0,
+            cam * stride + i1 * (width + 1) + j1,
+        )
+    )
+    sign = np.repeat(np.array([1.0, -1.0, -1.0, 1.0]), len(cam))
+    count = np.bincount(corner, sign, len(origins) * stride).reshape(-1, height + 1, width + 1)
+    return count.cumsum(axis=1).cumsum(axis=2)[:, :height, :width] > 0.5
+
+
+# Template faces as embree wants them (see _first_hits), per face array: a frame's scan
+# reuses the faces of the previous frames.
+_FACE_TUPLES: OrderedDict[bytes, np.ndarray] = OrderedDict()
+
+
+def _face_tuples(faces: np.ndarray) -> np.ndarray:
+    key = faces.tobytes()
+    if key not in _FACE_TUPLES:
+        tuples = np.empty(len(faces), dtype=object)
+        tuples[:] = list(
+            zip(*(faces[:, i].astype(np.int32).tolist() for i in range(3)), strict=True)
+        )
+        _FACE_TUPLES[key] = tuples
+        if len(_FACE_TUPLES) > 8:
+            _FACE_TUPLES.popitem(last=False)
+    _FACE_TUPLES.move_to_end(key)
+    return _FACE_TUPLES[key]
+
+
+def _first_hits(mesh: trimesh.Trimesh, origins, directions) -> tuple[np.ndarray, np.ndarray]:
+    """(triangle, ray) of every ray that hits ``mesh``: exactly what
+    ``mesh.ray.intersects_id(origins, directions, multiple_hits=False)`` returns.
+
+    With embree this is trimesh's own embree path (``trimesh.ray.ray_pyembree``), step for
+    step: the same float32 scene (vertices moved to their minimum and scaled to a 100-unit
+    box), the same unit float32 rays, the same query. Only the copy of the mesh into
+    embree is faster: embreex copies it element by element through Python indexing, which
+    is cheaper on Python floats and on a cached array of face tuples than on numpy arrays
+    (the stored values are the same float32 numbers and int32 indices).
+    tests/test_scanner.py checks the result against trimesh's.
+    """
+    if _embree_scene is None or not trimesh.ray.has_embree:
+        tri, ray = mesh.ray.intersects_id(origins, directions, multiple_hits=False)
+        return np.asarray(tri), np.asarray(ray)
+    scale = float(100.0 / mesh.scale)
+    vertices = np.array(mesh.vertices, dtype=np.float64)
+    origin = vertices.min(axis=0)
+    scaled = ((vertices - origin) * scale).astype(np.float32)
+    scene = _embree_scene.EmbreeScene()
+    _EmbreeTriangles(scene, scaled.astype(object), _face_tuples(np.asarray(mesh.faces)))
+    directions = trimesh.util.unitize(np.array(directions, dtype=np.float64))
+    origins = (np.array(origins, dtype=np.float64) - origin) * scale
+    query = scene.run(origins.astype(np.float32), directions.astype(np.float32))
+    ray = np.flatnonzero(query != -1)
+    return query[ray].astype(np.int64), ray
+
+
 def _as_mesh_arrays(verts, faces) -> tuple[np.ndarray, np.ndarray]:
     verts = np.asarray(verts)
     faces = np.asarray(faces)
@@ -389,7 +486,13 @@ def scan_mesh(
     py = np.einsum("cnk,ck->cn", rel, up) / depth_c
     in_x = (x >= px.min(1, keepdims=True)) & (x <= px.max(1, keepdims=True))
     in_y = (y >= py.min(1, keepdims=True)) & (y <= py.max(1, keepdims=True))
-    cam_id, i_id, j_id = np.nonzero(in_y[:, :, None] & in_x[:, None, :])
+    cast = in_y[:, :, None] & in_x[:, None, :]
+    # ...and of those, only the ones near a triangle (most rays in the box miss the body).
+    # Leaving out rays that cannot hit changes nothing: each ray is cast on its own.
+    cover = _coverage(verts, faces, origins, forward, right, up, offset, config)
+    if cover is not None:
+        cast &= cover
+    cam_id, i_id, j_id = np.nonzero(cast)
     rays = (
         forward[cam_id]
         + x[cam_id, j_id][:, None] * right[cam_id]
@@ -399,7 +502,7 @@ def scan_mesh(
     rays /= ray_len[:, None]
 
     mesh = trimesh.Trimesh(verts, faces, process=False)
-    tri, hit = mesh.ray.intersects_id(origins[cam_id], rays, multiple_hits=False)
+    tri, hit = _first_hits(mesh, origins[cam_id], rays)
     cam_id, i_id, j_id, rays, ray_len = cam_id[hit], i_id[hit], j_id[hit], rays[hit], ray_len[hit]
     normal = mesh.face_normals[tri]
     cos_ray = np.einsum("nk,nk->n", normal, rays)
@@ -415,8 +518,9 @@ def scan_mesh(
 
     # Holes first: they remove surface the camera would have seen, whatever the angle.
     keep = np.ones(len(tri), dtype=bool)
+    bounds = np.searchsorted(cam_id, np.arange(n_cam + 1))  # the hits are ordered by camera
     for cam in range(n_cam):
-        sel = np.nonzero(cam_id == cam)[0]
+        sel = np.arange(bounds[cam], bounds[cam + 1])
         keep[sel[_hole_mask(i_id[sel], j_id[sel], config, rng)]] = False
     # Grazing dropout against the true face normal (either side: the mesh may be open).
     incidence = np.arccos(np.clip(np.abs(cos_ray), 0.0, 1.0))

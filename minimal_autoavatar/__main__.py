@@ -1,74 +1,199 @@
-"""Command line: ``python -m minimal_autoavatar demo``.
+"""Command line: ``python -m minimal_autoavatar {demo,train,rollout,export-model}``.
 
-``demo`` is the main job of the README: build (or verify) the tutorial dataset, then
-run every later stage of the pipeline that exists, and say plainly which stages do not
-exist yet rather than pretend.
+demo            the README's main command: the tutorial dataset, the shipped model, a rollout
+                beside the ground truth and the model's recorded metrics (in fast mode: the
+                tiny dataset and a model trained on the spot)
+train           python -m minimal_autoavatar train --config tutorial [--device cpu|cuda|mps]
+rollout         python -m minimal_autoavatar rollout [--checkpoint FILE] --motion one_leg_loose
+export-model    python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
 
-from .settings import pick
-
-NOT_YET = (
-    "training (stage 1 teacher forcing, stage 2 rollout), the shipped tutorial model, "
-    "autoregressive rollout and the Table 1 metrics"
-)
+from .settings import fast_mode
 
 
-def demo(out: Path, preset: str | None = None) -> int:
+def _print_metrics(metadata: dict) -> None:
+    m = metadata["metadata"]["metrics"]
+    print(f"      mean scan-to-prediction distance (mm), meshes at {m['resolution']}^3:")
+    print("      split          steps  prediction  true surface (noise floor)")
+    for split in ("interpolation", "extrapolation"):
+        e = m[split]
+        for k in e["prediction_mm"]:
+            print(
+                f"      {split:13s}  {k:>5s}  {e['prediction_mm'][k]:10.2f}  "
+                f"{e['noise_floor_mm'][k]:10.2f}   ({e['n_rollouts']} rollouts)"
+            )
+
+
+def rollout_command(
+    checkpoint: Path | None,
+    motion: str,
+    start: int,
+    frames: int,
+    resolution: int,
+    out: Path,
+    device: str = "cpu",
+) -> int:
+    from data_synth.dataset import Dataset
+
+    from .pretrained import SHIPPED
+    from .rollout import rollout, write_rollout
+    from .train import TrainConfig, load_checkpoint, load_model
+
+    checkpoint = checkpoint or SHIPPED
+    config = TrainConfig.from_dict(load_checkpoint(checkpoint)["config"])
+    ds = Dataset(config.dataset)
+    model, _ = load_model(checkpoint, ds, device)
+    subject = config.subject
+    seq = ds.sequence(subject, motion)
+    T = model.history
+    start = max(start, T)
+    frames = min(frames, seq.n_frames - start)
+    print(f"rollout of {subject}/{motion}, frames {start}..{start + frames - 1}, from {checkpoint}")
+    result = rollout(
+        model,
+        seq.fit_quats,
+        seq.fit_trans,
+        start,
+        frames,
+        history=seq.gt_heights[start - T : start],
+        mesh_resolution=resolution,
+        progress=True,
+    )
+    truth = ds.true_surface(subject, motion)[start : start + frames].numpy()
+    paths = write_rollout(result, out, truth, ds.template(subject).faces.numpy())
+    print(f"wrote {len(paths) - 1} PLY files and {paths[-1]}")
+    return 0
+
+
+def demo(out: Path) -> int:
     from data_synth.dataset import Dataset
     from data_synth.stats import dynamics_table
 
-    from . import viz
+    from .metrics import evaluate_rollouts
+    from .pretrained import check_shipped, load_tutorial_model
+    from .rollout import rollout, write_rollout
+    from .train import get_config, load_model, train
 
-    preset = preset or pick("tutorial", "tiny")
     t0 = time.perf_counter()
-    print(f"[1/2] dataset '{preset}'")
+    preset = "tiny" if fast_mode() else "tutorial"
+    print(f"[1/4] dataset '{preset}'")
     ds = Dataset(preset)
     print(f"      {ds}")
     for split, clips in ds.splits.items():
         print(f"      {split:13s} {sum(c.n_frames for c in clips):5d} frames in {len(clips)} clips")
     print(dynamics_table(ds))
 
-    print("[2/2] animation of a ground-truth sequence (true surface beside the fitted template)")
-    out.mkdir(parents=True, exist_ok=True)
-    subject, motion = ds.config.subjects[-1], "jumping_jacks"
-    true = ds.true_surface(subject, motion).numpy()
-    fit, _ = ds.fitted_body(subject, motion)
-    dyn = ds.sequence(subject, motion).dynamic_offsets.numpy() * 1000.0
-    faces = ds.template(subject).faces
-    path = viz.animate(
-        [true, fit.numpy()],
-        faces,
-        out / f"{subject}_{motion}.gif",
-        fps=20,
-        scalars=[dyn, None],
-        scalar_title="dynamic offset (mm)",
-        clim=(-20, 20),
-        stride=3,
-        titles=["true surface", "fitted template"],
+    if fast_mode():
+        print("[2/4] fast mode: training the 'tiny' config on the spot (seconds)")
+        ckpt = train(get_config("tiny"), out=out / "run_tiny", restart=True)
+        model, meta = load_model(ckpt, ds)
+    else:
+        print("[2/4] the shipped tutorial model")
+        model, meta = load_tutorial_model(ds)
+        tr = meta["metadata"]["training"]
+        print(
+            f"      trained by `{meta['metadata']['made_by'][0]}` in "
+            f"{meta['metadata']['train_seconds'] / 60:.1f} min: "
+            + ", ".join(
+                f"{k} {v['iterations']} it at {v['iterations_per_second']:.2f} it/s"
+                for k, v in tr.items()
+            )  # fmt: skip
+        )
+    subject = get_config(meta["config"]["name"]).subject
+
+    motion = dict(ds.config.extrapolation_motion)[subject]
+    n = 8 if fast_mode() else 40
+    start = 10 if fast_mode() else 20
+    print(f"[3/4] rollout of {n} frames on the unseen motion {subject}/{motion}")
+    seq = ds.sequence(subject, motion)
+    T = model.history
+    result = rollout(
+        model,
+        seq.fit_quats,
+        seq.fit_trans,
+        start,
+        n,
+        history=seq.gt_heights[start - T : start],
+        mesh_resolution=64 if fast_mode() else 128,
+        progress=True,
     )
-    print(f"      wrote {path}")
+    truth = ds.true_surface(subject, motion)[start : start + n].numpy()
+    paths = write_rollout(result, out / "rollout", truth, ds.template(subject).faces.numpy())
+    print(f"      wrote {len(paths) - 1} PLY meshes and {paths[-1]}")
+
+    print("[4/4] metrics")
+    if fast_mode():
+        e = evaluate_rollouts(model, ds, subject, "extrapolation", steps=(1, 2), resolution=64)
+        print("      (a model trained for seconds: the numbers only show the pipeline runs)")
+        print("      " + e.table().replace("\n", "\n      "))
+    else:
+        _print_metrics(meta)
+        recorded, measured = check_shipped(model, ds, meta)
+        print(f"      quick check: recorded {recorded:.3f} mm, measured now {measured:.3f} mm")
     print(f"done in {time.perf_counter() - t0:.0f} s.")
-    print(f"Not implemented yet, so not run: {NOT_YET}.")
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m minimal_autoavatar")
+    parser = argparse.ArgumentParser(
+        prog="python -m minimal_autoavatar",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="the tutorial pipeline, end to end")
     d.add_argument("--out", type=Path, default=Path("outputs/demo"))
-    d.add_argument(
-        "--preset", default=None, help="dataset preset (default: tutorial; tiny in fast mode)"
-    )
+
+    from .train import CONFIGS
+
+    t = sub.add_parser("train", help="two-stage training of a config")
+    t.add_argument("--config", default="tutorial", choices=list(CONFIGS))
+    t.add_argument("--device", default="cpu", help="cpu, cuda or mps")
+    t.add_argument("--out", type=Path, default=None, help="run folder (default runs/CONFIG)")
+    t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
+    t.add_argument("--data-root", type=Path, default=None, help="where the datasets live")
+
+    r = sub.add_parser("rollout", help="roll a model out on a sequence; PLY meshes and a GIF")
+    r.add_argument("--checkpoint", type=Path, default=None, help="default: the shipped model")
+    r.add_argument("--motion", default="one_leg_loose")
+    r.add_argument("--start", type=int, default=20, help="first predicted frame")
+    r.add_argument("--frames", type=int, default=60)
+    r.add_argument("--resolution", type=int, default=128, help="marching-cubes grid")
+    r.add_argument("--device", default="cpu")
+    r.add_argument("--out", type=Path, default=Path("outputs/rollout"))
+
+    e = sub.add_parser("export-model", help="evaluate a finished run and write the shipped file")
+    e.add_argument("checkpoint", type=Path)
+    e.add_argument("--out", type=Path, default=None, help="default: the shipped model's path")
     args = parser.parse_args(argv)
-    return demo(args.out, args.preset)
+
+    if args.command == "demo":
+        return demo(args.out)
+    if args.command == "train":
+        from .train import train
+
+        path = train(args.config, args.out, args.device, args.data_root, args.restart)
+        print(f"checkpoint: {path}")
+        return 0
+    if args.command == "rollout":
+        return rollout_command(
+            args.checkpoint, args.motion, args.start, args.frames, args.resolution, args.out,
+            args.device,
+        )  # fmt: skip
+    from .pretrained import SHIPPED, export_model
+
+    path = export_model(args.checkpoint, args.out or SHIPPED)
+    print(f"wrote {path} and {path.with_suffix('.json')}")
+    print(json.dumps(json.loads(path.with_suffix(".json").read_text())["metadata"], indent=1))
+    return 0
 
 
 if __name__ == "__main__":

@@ -19,7 +19,11 @@ d_j and c_j do not change when the body and the query move rigidly together, so 
 decoder is rotation- and translation-invariant by construction: the same network serves
 every pose. A PointNet-like MLP maps each neighbour to a feature and a weight logit; max
 pooling is replaced by a softmax-weighted average over the k neighbours (smoother); a
-head maps the pooled feature to f(q).
+head maps the pooled feature to f(q). One departure from the paper (`neighbour_fade`): each
+weight fades to zero before its neighbour leaves the k nearest, so f(q) has no jumps where
+the neighbour set changes. A second one, optional (``template_prior``, used by the tutorial
+training config): the network predicts the residual from the posed template's own signed
+distance, so that a few hundred CPU iterations suffice.
 
 From the authors' code (not in the paper): d and c pass a small positional encoding; the
 MLP is 82 -> 128 -> 128 (64 feature channels + 2 x 9 encoded scalars) with Softplus(beta
@@ -46,6 +50,8 @@ __all__ = [
     "neighbour_features",
     "positional_encoding",
     "weighted_pooling",
+    "neighbour_fade",
+    "template_plane_distance",
     "DecoderConfig",
     "DECODER_SIZES",
     "DecoderDetails",
@@ -79,7 +85,7 @@ def _morton_order(x: torch.Tensor, bits: int = 10) -> torch.Tensor:
 
 
 def knn(
-    queries: torch.Tensor, points: torch.Tensor, k: int, chunk: int = 64
+    queries: torch.Tensor, points: torch.Tensor, k: int, chunk: int = 64, method: str = "auto"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The k nearest ``points`` of every query, exact, nearest first.
 
@@ -96,9 +102,11 @@ def knn(
     distance from m to its k-th nearest point, every query q of the block has its k
     nearest within u = D_k + rho (triangle inequality: |q - m| <= rho), and a point farther
     than u from the box B is farther than u from every q in it. Only the points within u
-    of B are compared (for near-surface queries on the body, about half of S). On a CPU
-    scipy's cKDTree is several times faster (benchmarks/knn.py); this search stays in torch,
-    on any device, with batches.
+    of B are compared (for near-surface queries on the body, about half of S).
+
+    method: "auto" (the default) uses scipy's cKDTree for CPU tensors, several times faster
+    there (benchmarks/knn.py), and the blocked torch search on other devices; "torch" or
+    "kdtree" force one. Both are exact; they may order exactly equal distances differently.
     """
     check_shape("queries", queries, (3,), "Pass query points (..., N, 3) in metres.")
     check_shape("points", points, (-1, 3), "Pass candidate points (..., S, 3) in metres.")
@@ -116,6 +124,32 @@ def knn(
     N = queries.shape[-2]
     q = queries.expand(*batch, N, 3).reshape(-1, N, 3)
     p = points.expand(*batch, S, 3).reshape(-1, S, 3)
+    if method not in ("auto", "torch", "kdtree"):
+        raise ValueError(f'method must be "auto", "torch" or "kdtree", got {method!r}.')
+    if method == "kdtree" or (method == "auto" and q.device.type == "cpu"):
+        idx = _knn_kdtree(q, p, k)
+    else:
+        idx = _knn_blocks(q, p, k, chunk)
+    nearest = torch.gather(p, 1, idx.reshape(idx.shape[0], N * k, 1).expand(-1, -1, 3))
+    dist = (q[:, :, None, :] - nearest.reshape(-1, N, k, 3)).norm(dim=-1)  # (B, N, k)
+    return dist.reshape(*batch, N, k), idx.reshape(*batch, N, k)
+
+
+def _knn_kdtree(q: torch.Tensor, p: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, N, k) indices by scipy's cKDTree, one tree per batch entry (CPU tensors)."""
+    from scipy.spatial import cKDTree
+
+    out = []
+    qs, ps = q.detach().cpu().double().numpy(), p.detach().cpu().double().numpy()
+    for qb, pb in zip(qs, ps, strict=True):
+        _, i = cKDTree(pb).query(qb, k)
+        out.append(torch.from_numpy(i.reshape(len(qb), k)))
+    return torch.stack(out).to(device=q.device, dtype=torch.long)
+
+
+def _knn_blocks(q: torch.Tensor, p: torch.Tensor, k: int, chunk: int) -> torch.Tensor:
+    """(B, N, k) indices by the blocked, pruned brute force of `knn` (any device)."""
+    N = q.shape[1]
     idx = torch.empty(q.shape[0], N, k, dtype=torch.long, device=q.device)
     with torch.no_grad():
         for b in range(q.shape[0]):
@@ -132,9 +166,7 @@ def knn(
                 near = torch.nonzero(to_box <= u * (1 + 1e-5)).squeeze(1)
                 dist = torch.cdist(block, pb[near], compute_mode="donot_use_mm_for_euclid_dist")
                 idx[b, sel] = near[dist.topk(k, dim=-1, largest=False).indices]
-    nearest = torch.gather(p, 1, idx.reshape(idx.shape[0], N * k, 1).expand(-1, -1, 3))
-    dist = (q[:, :, None, :] - nearest.reshape(-1, N, k, 3)).norm(dim=-1)  # (B, N, k)
-    return dist.reshape(*batch, N, k), idx.reshape(*batch, N, k)
+    return idx
 
 
 def _gather_vertices(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -206,13 +238,19 @@ def positional_encoding(x: torch.Tensor, num_freqs: int) -> torch.Tensor:
     return torch.cat(out, dim=-1)
 
 
-def weighted_pooling(features: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+def weighted_pooling(
+    features: torch.Tensor, logits: torch.Tensor, fade: torch.Tensor | None = None
+) -> torch.Tensor:
     """The weighted average pooling of Sec. 3.3 (max pooling of PointNet, made smooth).
 
     features: (..., N, k, F), one feature per neighbour. logits: (..., N, k), one weight
     logit per neighbour. Returns (..., N, F) = sum_j w_j features_j with w = softmax of the
     logits over the k neighbours (w_j > 0, sum_j w_j = 1). ``torch.softmax`` subtracts the
     largest logit before exponentiating, so large logits do not overflow.
+
+    fade: optional (..., N, k) factors in [0, 1] that multiply the weights before they are
+    renormalised (`neighbour_fade`), so that a neighbour about to leave the k nearest counts
+    for nothing; None is the paper's plain softmax.
     """
     check_shape("features", features, (-1, -1, -1), "Pass per-neighbour features (..., N, k, F).")
     if logits.shape != features.shape[:-1]:
@@ -220,8 +258,57 @@ def weighted_pooling(features: torch.Tensor, logits: torch.Tensor) -> torch.Tens
             f"logits must have shape (..., N, k) = {tuple(features.shape[:-1])}, one per "
             f"neighbour of features {tuple(features.shape)}, got {tuple(logits.shape)}."
         )
-    w = torch.softmax(logits, dim=-1)
+    w = _pooling_weights(logits, fade)
     return (w[..., None] * features).sum(-2)
+
+
+def _pooling_weights(logits: torch.Tensor, fade: torch.Tensor | None) -> torch.Tensor:
+    w = torch.softmax(logits, dim=-1)
+    if fade is None:
+        return w
+    if fade.shape != logits.shape:
+        raise ValueError(
+            f"fade must have the shape of logits {tuple(logits.shape)}, got {tuple(fade.shape)}."
+        )
+    w = w * fade
+    return w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+
+
+def neighbour_fade(d: torch.Tensor, d_next: torch.Tensor) -> torch.Tensor:
+    """How much each of the k nearest neighbours may count: (1 - (d_j / d_{k+1})^2)^2.
+
+    d: (..., N, k) distances of the k nearest, metres. d_next: (..., N) the distance of the
+    (k+1)-th nearest. Returns (..., N, k) in [0, 1]: 1 for a neighbour much closer than the
+    (k+1)-th, falling to 0 (with zero slope) as it gets as far as the (k+1)-th.
+
+    Why: the k-NN set changes where a query is as far from its k-th neighbour as from the
+    (k+1)-th; there one neighbour is swapped for another, and with plain softmax pooling
+    f(q) jumps (by millimetres on an untrained decoder; marching cubes shows the jumps as
+    ridges). Where the swap happens both the leaving and the entering neighbour have
+    d = d_{k+1}, i.e. weight 0, so the pooled feature and f(q) are continuous. This is not
+    in the paper nor in the authors' code; ``DecoderConfig(fade=False)`` removes it.
+    """
+    r = (d / d_next[..., None].clamp_min(1e-12)).clamp(max=1.0)
+    return (1.0 - r * r) ** 2
+
+
+def template_plane_distance(
+    d: torch.Tensor, c: torch.Tensor, fade: torch.Tensor, eps: float = 0.01
+) -> torch.Tensor:
+    """sum_j w_j (q - v_j) . n_j: the signed distance from q to its neighbours' tangent
+    planes, averaged with weights w_j proportional to fade_j / (d_j^2 + eps^2).
+
+    d, c, fade: (..., N, k) from `neighbour_features` and `neighbour_fade` (which makes the
+    average continuous in q); c_j d_j is the signed distance of q to the plane through v_j
+    normal to n_j. eps: metres, keeps the weights finite on a vertex. Returns (..., N) metres,
+    about the signed distance to the posed template (negative inside; on the tutorial
+    template within 1-2 mm of it in the median, 0-2 cm from the surface): the starting point
+    of a decoder with ``DecoderConfig(template_prior=True)``. Nearer planes weigh more,
+    because far neighbours' planes tilt away on a curved body and bias the average inwards.
+    """
+    w = fade / (d * d + eps * eps)
+    w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+    return (w * c * d).sum(-1)
 
 
 # ------------------------------------------------------------------------- the decoder
@@ -239,6 +326,13 @@ class DecoderConfig:
     softplus_beta: sharpness of Softplus(beta), a smooth ReLU whose second derivative
         exists (the Eikonal loss differentiates f twice); 100 as in IGR.
     weight_norm: reparametrise every linear layer as g v / ||v|| (IGR's network).
+    fade: fade each neighbour's pooling weight out before it leaves the k nearest
+        (`neighbour_fade`), so that f(q) is continuous; False is the paper's pooling.
+    template_prior: add `template_plane_distance`, about the signed distance to the posed
+        template, to the head's output, so the network learns only the residual (personal
+        shape and dynamics) and starts from the body instead of f = 0. Not in the paper; the
+        ``tutorial`` training config (`train.CONFIGS`) uses it because it trains for
+        hundreds of iterations, not 90 000.
     """
 
     feature_channels: int = 64
@@ -247,6 +341,8 @@ class DecoderConfig:
     pos_freqs: int = 4
     softplus_beta: float = 100.0
     weight_norm: bool = True
+    fade: bool = True
+    template_prior: bool = False
 
     def __post_init__(self):
         for name in ("feature_channels", "k", "hidden"):
@@ -278,7 +374,8 @@ class DecoderDetails:
 
     sdf: (..., N) metres. idx: (..., N, k) long, the neighbours N_k(q) as indices into the
     V template vertices (not into knn_idx), nearest first. weights: (..., N, k), the
-    softmax pooling weights (sum to 1 over k). d, c: (..., N, k), the neighbour features.
+    pooling weights (softmax, times the fade when config.fade; sum to 1 over k). d, c:
+    (..., N, k), the neighbour features.
     """
 
     sdf: torch.Tensor
@@ -298,7 +395,8 @@ class SDFDecoder(nn.Module):
 
     The head's last layer starts at zero, so f(q) = 0 everywhere before training (the
     zero level set is undecided, every gradient comes from the data); the other layers
-    keep PyTorch's default initialisation.
+    keep PyTorch's default initialisation. With ``config.template_prior`` the decoder starts
+    from the posed template instead: f(q) = head(e) + `template_plane_distance`.
     """
 
     def __init__(self, config: DecoderConfig = DecoderConfig()):
@@ -363,10 +461,16 @@ class SDFDecoder(nn.Module):
         """`forward`, returning the neighbours, pooling weights and d, c as well."""
         self._check(queries, Z, verts, normals, knn_idx)
         knn_idx = knn_idx.to(verts.device)
-        # N_k(q): the k nearest among the subsample, mapped back to template vertex indices.
-        _, sub = knn(queries, verts[..., knn_idx, :], self.config.k)
-        idx = knn_idx[sub]  # (..., N, k)
-        d, c = neighbour_features(queries, verts, normals, idx)
+        # N_k(q): the k nearest among the subsample, mapped back to template vertex indices;
+        # with fade, one more, whose distance sets where the others fade out.
+        k, cfg = self.config.k, self.config
+        extra = (cfg.fade or cfg.template_prior) and k < knn_idx.shape[0]
+        _, sub = knn(queries, verts[..., knn_idx, :], k + 1 if extra else k)
+        d, c = neighbour_features(queries, verts, normals, knn_idx[sub])
+        idx = knn_idx[sub[..., :k]]  # (..., N, k)
+        fade = neighbour_fade(d[..., :k], d[..., k]) if extra else torch.ones_like(d)
+        w_fade = fade if cfg.fade and extra else None
+        d, c = d[..., :k], c[..., :k]
         z = _gather_vertices(Z, idx)  # (..., N, k, C)
         batch = torch.broadcast_shapes(z.shape[:-1], d.shape)
         F = self.config.pos_freqs
@@ -374,8 +478,10 @@ class SDFDecoder(nn.Module):
         x = torch.cat((z.expand(*batch, -1), pe.expand(*batch, -1)), -1)
         e = self.point_mlp(x)  # (..., N, k, H)
         logits = self.weight_logit(e)[..., 0]  # (..., N, k)
-        sdf = self.head(weighted_pooling(e, logits))[..., 0]  # (..., N)
-        return DecoderDetails(sdf, idx, torch.softmax(logits, dim=-1), d, c)
+        sdf = self.head(weighted_pooling(e, logits, w_fade))[..., 0]  # (..., N)
+        if cfg.template_prior:
+            sdf = sdf + template_plane_distance(d, c, fade)
+        return DecoderDetails(sdf, idx, _pooling_weights(logits, w_fade), d, c)
 
     def forward(
         self,

@@ -247,6 +247,42 @@ def _as_numpy(name: str, x, last: int) -> np.ndarray:
     return a
 
 
+def _mean_exit_of_sheets(
+    num_rays: int,
+    ray: np.ndarray,
+    t: np.ndarray,
+    leaves: np.ndarray,
+    h_min: float,
+    h_max: float,
+    window: float,
+) -> np.ndarray:
+    """Heights (num_rays,) from every hit of every ray: ray (K,) ray index, t (K,) distance
+    from the ray's origin v + h_min n, leaves (K,) n . face normal (> 0: an exit).
+
+    A ray whose first hit is an exit within h_max - h_min gets h_min + the mean distance of
+    its exits in [t_first, t_first + window] that come before its first entry; every other
+    ray gets h_min. The result is clipped to h_max.
+    """
+    order = np.lexsort((t, ray))  # by ray, then along the ray; a stable, deterministic order
+    ray, t, leaves = ray[order], t[order], leaves[order]
+    first = np.ones(len(ray), dtype=bool)
+    first[1:] = ray[1:] != ray[:-1]
+    t_first = np.full(num_rays, np.nan)  # NaN: no valid first exit
+    valid = first & (leaves > 0) & (t <= h_max - h_min)
+    t_first[ray[valid]] = t[valid]
+    near = t <= t_first[ray] + window  # False for the rays with NaN
+    entry = near & (leaves < 0)
+    t_entry = np.full(num_rays, np.inf)
+    np.minimum.at(t_entry, ray[entry], t[entry])
+    counted = near & (leaves > 0) & (t < t_entry[ray])
+    total = np.bincount(ray[counted], weights=t[counted], minlength=num_rays)
+    count = np.bincount(ray[counted], minlength=num_rays)
+    heights = np.full(num_rays, h_min)
+    found = count > 0
+    heights[found] = np.minimum(h_min + total[found] / count[found], h_max)
+    return heights
+
+
 def signed_heights_from_mesh(
     mesh_verts,
     mesh_faces,
@@ -254,6 +290,7 @@ def signed_heights_from_mesh(
     normals,
     h_min: float = H_MIN,
     h_max: float = H_MAX,
+    window: float = 0.01,
 ) -> torch.Tensor:
     """Ground-truth signed heights measured on a raw scan mesh by ray casting.
 
@@ -262,17 +299,39 @@ def signed_heights_from_mesh(
         convention of `geometry.vertex_normals`). numpy arrays or torch tensors.
     verts: (..., M, 3) observer points, metres. normals: (..., M, 3) unit normals, outwards.
     h_min, h_max: search range, metres.
+    window: metres, how far beyond the first exit the exits of overlapping sheets are
+        averaged; 0 keeps the first exit alone.
 
     One ray per observer point starts at v + h_min n and runs along +n (trimesh, with the
-    embree backend when embreex is installed). Its first hit within h_max - h_min counts if
-    the ray leaves the scan there (n . face normal > 0); otherwise, or with no hit, the height
-    is h_min: the same rule as `signed_heights`. A ray that passes through a hole of the scan
-    finds no crossing and gets h_min too, so holes show up as h_min "dents" in H.
+    embree backend when embreex is installed), and every triangle it crosses is recorded.
+    Which crossing counts is the rule of `signed_heights`: the ray's first hit must lie within
+    h_max - h_min and leave the scan there (n . face normal > 0); otherwise, or with no hit,
+    the height is h_min. A ray that passes through a hole of the scan finds no crossing and
+    gets h_min too, so holes show up as h_min "dents" in H.
+
+    Overlapping sheets. A raw scan is the union of several cameras' depth maps: near most
+    surface points two or three sheets overlap, each displaced by its own depth noise and
+    cutting its own chords through the surface, so a ray leaves the surface once per sheet,
+    a few millimetres apart. The first of these exits is their minimum, which lies inside
+    the surface on average (by about 0.56 sigma for two sheets, 0.85 sigma for three, sigma
+    the noise along the ray, up to about 2 mm at 2.5 m). The height is therefore the mean of
+    the exits at distances [t_first, t_first + window] along the ray, t_first the first
+    exit, stopping at the first entry: an entry means the ray goes into another part of the
+    body, and the exits behind it are that part's. The default window, 1 cm, spans several
+    noise sigmas and keeps out the exits of surfaces farther away whose entry the ray missed
+    (another part of the body seen through a hole, a flying pixel's triangle). The mean
+    removes the bias of taking the innermost sheet, not that of the sheets' own chords,
+    which lie inside a convex surface. On a closed mesh exits and entries alternate, so the
+    height is the first exit, as with `signed_heights`. Heights are clipped to h_max;
+    distances along the ray are computed in float64 from the hit triangles' planes (embree
+    works in float32). Same inputs give the same heights.
 
     Returns heights (..., M), a torch tensor with the dtype and device of ``verts`` when it is
     one, float32 on the CPU otherwise.
     """
     _check_range(h_min, h_max)
+    if not (np.isfinite(window) and window >= 0):
+        raise ValueError(f"window must be a finite distance >= 0 metres, got {window!r}.")
     mv = _as_numpy("mesh_verts", mesh_verts, 3).astype(np.float64)
     mf = _as_numpy("mesh_faces", mesh_faces, 3)
     if mv.ndim != 2 or mf.ndim != 2:
@@ -294,16 +353,14 @@ def signed_heights_from_mesh(
     v, n = v.reshape(-1, 3), n.reshape(-1, 3)
     origins = v + h_min * n
     mesh = trimesh.Trimesh(mv, mf, process=False)
-    tri = mesh.ray.intersects_first(origins, n)
-    heights = np.full(len(v), h_min)
-    idx = np.flatnonzero(tri >= 0)
-    fn = mesh.face_normals[tri[idx]]
-    leaves = np.einsum("ij,ij->i", n[idx], fn)
-    idx, fn, leaves = idx[leaves > 0], fn[leaves > 0], leaves[leaves > 0]
-    # Distance along the ray to the hit triangle's plane, in float64 (embree works in float32).
-    t = np.einsum("ij,ij->i", mesh.triangles[tri[idx], 0] - origins[idx], fn) / leaves
-    in_range = t <= h_max - h_min
-    heights[idx[in_range]] = h_min + t[in_range]
+    tri, ray = mesh.ray.intersects_id(origins, n, multiple_hits=True)
+    fn = mesh.face_normals[tri]
+    leaves = np.einsum("ij,ij->i", n[ray], fn)
+    sharp = leaves != 0  # a ray in its triangle's plane crosses nothing
+    tri, ray, fn, leaves = tri[sharp], ray[sharp], fn[sharp], leaves[sharp]
+    # Distance along the ray to the hit triangle's plane, in float64.
+    t = np.einsum("ij,ij->i", mesh.triangles[tri, 0] - origins[ray], fn) / leaves
+    heights = _mean_exit_of_sheets(len(v), ray, t, leaves, h_min, h_max, window)
     out = torch.from_numpy(heights.reshape(batch))
     if isinstance(verts, torch.Tensor):
         return out.to(dtype=verts.dtype, device=verts.device)

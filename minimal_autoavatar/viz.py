@@ -112,9 +112,13 @@ def animate(
 ):
     """Write a GIF (or MP4, by the suffix) of one or more mesh sequences side by side.
 
-    sequences: list of (N, V, 3) vertex arrays (or one array), metres, same topology.
-    faces: (F, 3) triangles, or a list of them (one per sequence).
-    scalars: optional list of (N, V) per-vertex values to colour by, with ``clim``.
+    sequences: list of (N, V, 3) vertex arrays (or one array), metres, one topology per
+        sequence; or, for meshes whose topology changes every frame (marching cubes), a
+        list of N (verts, faces) pairs in place of an array.
+    faces: (F, 3) triangles, or a list of them (one per sequence; None for a sequence of
+        (verts, faces) pairs).
+    scalars: optional list of (N, V) per-vertex values to colour by, with ``clim`` (for
+        the array sequences; None for the others).
     stride: keep every ``stride``-th frame (a 60 fps sequence at stride 3 plays at 20 fps).
     scalar_title: the colour bar's title, e.g. ``"offset (mm)"``.
     The camera frames the whole sequence (all frames), so raised arms and hops stay in view.
@@ -130,13 +134,22 @@ def animate(
     if not isinstance(sequences, list | tuple):
         sequences = [sequences]
     faces_list = faces if isinstance(faces, list | tuple) else [faces] * len(sequences)
+    if len(faces_list) != len(sequences):
+        raise ValueError(
+            f"faces must be one (F, 3) array or one entry per sequence ({len(sequences)}), "
+            f"got {len(faces_list)}."
+        )
+
+    def is_mesh_list(seq) -> bool:
+        return isinstance(seq, list | tuple) and len(seq) > 0 and isinstance(seq[0], tuple)
+
     n = min(len(s) for s in sequences)
     k = len(sequences)
     pl = pv.Plotter(off_screen=True, shape=(1, k), window_size=(window_size[0] * k, window_size[1]))
     meshes = []
     for i, (seq, fc) in enumerate(zip(sequences, faces_list, strict=True)):
         pl.subplot(0, i)
-        mesh = polydata(seq[0], fc)
+        mesh = polydata(*seq[0]) if is_mesh_list(seq) else polydata(seq[0], fc)
         kw = dict(color="#d9b38c", smooth_shading=True)
         if scalars is not None and scalars[i] is not None:
             mesh.point_data[name] = np.asarray(scalars[i][0])
@@ -151,8 +164,8 @@ def animate(
         if titles:
             pl.add_text(titles[i], font_size=10)
         pl.camera_position = "xy"
-        lo = np.asarray(seq).reshape(-1, 3).min(0)
-        hi = np.asarray(seq).reshape(-1, 3).max(0)
+        pts = np.concatenate([v for v, _ in seq]) if is_mesh_list(seq) else np.asarray(seq)
+        lo, hi = pts.reshape(-1, 3).min(0), pts.reshape(-1, 3).max(0)
         pl.reset_camera(bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]))
         pl.camera.zoom(0.92)  # a margin around the extremes
         meshes.append(mesh)
@@ -163,6 +176,9 @@ def animate(
     writer = imageio.get_writer(path, **timing)
     for t in tqdm(range(0, n, stride), desc="rendering", leave=False):
         for i, mesh in enumerate(meshes):
+            if is_mesh_list(sequences[i]):
+                mesh.copy_from(polydata(*sequences[i][t]))
+                continue
             mesh.points = np.asarray(sequences[i][t], dtype=np.float32)
             if scalars is not None and scalars[i] is not None:
                 mesh.point_data[name] = np.asarray(scalars[i][t])

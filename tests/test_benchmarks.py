@@ -131,7 +131,10 @@ def test_scan_heights_match_sdf_heights_on_a_synthetic_frame(tiny_frame):
     h_scan = signed_heights_from_mesh(scan.points, scan.faces, verts, normals)
     seen = (h_scan > H_MIN + 1e-4) & (h_sdf > H_MIN + 1e-4)
     assert seen.float().mean() > 0.8
-    # Measured 1.3 mm: the depth noise (2 mm along the rays), the first of several
-    # overlapping camera sheets being taken (an inward bias of about 1 mm) and depth-map
-    # chords cutting the corners of the true mesh.
-    assert (h_scan - h_sdf)[seen].abs().median() < 1.5e-3
+    # Measured 0.88 mm, signed median -0.56 mm (1.30 and -1.22 mm from the first exit
+    # alone, the innermost of the overlapping camera sheets). What remains is the depth noise
+    # (2 mm along the rays) and the depth-map chords cutting the corners of the true mesh,
+    # an inward bias of about 0.5 mm that a noise-free scan shows too.
+    diff = (h_scan - h_sdf)[seen]
+    assert diff.abs().median() < 1.0e-3
+    assert diff.median() > -0.8e-3

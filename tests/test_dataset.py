@@ -170,3 +170,30 @@ def test_cli_info_and_export(built, tmp_path, capsys):
     true = trimesh.load(tmp_path / "A_jumping_jacks_0005_true.obj", process=False)
     assert len(scan.vertices) > 500
     assert len(true.faces) == D.Dataset("tiny", built).template("A").num_faces
+
+
+def test_build_if_needed_skips_a_verified_dataset(built, capsys, monkeypatch):
+    calls = []
+    monkeypatch.setattr(D, "build", lambda *a, **k: calls.append(a))
+    assert cli(["--root", str(built), "build", "--preset", "tiny", "--if-needed"]) == 0
+    assert calls == [] and "up to date" in capsys.readouterr().out
+    assert cli(["--root", str(built), "build", "--preset", "tiny"]) == 0  # asked: builds
+    assert len(calls) == 1
+
+
+def test_manifest_hash_names_the_data_not_the_code(built, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(built / "tiny", copy / "tiny")
+    h = D.manifest_hash("tiny", copy)
+    assert h == D.manifest_hash("tiny", built) and len(h) == 16
+    path = copy / "tiny" / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["generator"] = "0" * 16  # other code that wrote the same bytes
+    path.write_text(json.dumps(manifest))
+    assert D.manifest_hash("tiny", copy) == h
+    first = sorted(manifest["files"])[0]
+    manifest["files"][first]["sha256"] = "f" * 64  # other bytes
+    path.write_text(json.dumps(manifest))
+    assert D.manifest_hash("tiny", copy) != h

@@ -3,6 +3,8 @@ features, softmax pooling, and an SDF that does not change when the body moves r
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -14,7 +16,9 @@ from minimal_autoavatar.decoder import (
     DecoderConfig,
     SDFDecoder,
     knn,
+    neighbour_fade,
     neighbour_features,
+    template_plane_distance,
     weighted_pooling,
 )
 from minimal_autoavatar.geometry import quat_from_axis_angle, quat_rotate
@@ -54,10 +58,11 @@ def _queries(verts, n, seed):
 @pytest.mark.parametrize("chunk", [3, 64, 10_000])
 @pytest.mark.parametrize("k", [1, 5, 20])
 def test_knn_matches_ckdtree(chunk, k):
+    """The blocked torch search (used on GPUs) against scipy."""
     g = torch.Generator().manual_seed(k + chunk)
     points = torch.rand(300, 3, generator=g, dtype=torch.float64)
     queries = torch.rand(250, 3, generator=g, dtype=torch.float64) * 1.2 - 0.1
-    dist, idx = knn(queries, points, k, chunk=chunk)
+    dist, idx = knn(queries, points, k, chunk=chunk, method="torch")
     want_d, want_i = cKDTree(points.numpy()).query(queries.numpy(), k)
     want_d, want_i = want_d.reshape(250, k), want_i.reshape(250, k)
     assert idx.dtype == torch.long and idx.shape == (250, k)
@@ -65,22 +70,25 @@ def test_knn_matches_ckdtree(chunk, k):
     np.testing.assert_array_equal(idx.numpy(), want_i)  # random data: no ties, same order
 
 
-def test_knn_on_the_body_float32():
+@pytest.mark.parametrize("method", ["torch", "kdtree"])
+def test_knn_on_the_body_float32(method):
     t = build_template("A", "tiny")
     points = t.verts[t.knn_idx]
     queries = _queries(t.verts, 1000, seed=2).float()
-    dist, idx = knn(queries, points, 20)
+    dist, idx = knn(queries, points, 20, method=method)
+    assert dist.dtype == torch.float32
     want_d, want_i = cKDTree(points.double().numpy()).query(queries.double().numpy(), 20)
     np.testing.assert_allclose(dist.numpy(), want_d, atol=1e-6)
     same = [set(a) == set(b) for a, b in zip(idx.numpy(), want_i, strict=True)]
     assert np.mean(same) > 0.999  # float32 rounding may swap a near-tie at the k-th place
 
 
-def test_knn_batches_broadcast():
+@pytest.mark.parametrize("method", ["torch", "kdtree"])
+def test_knn_batches_broadcast(method):
     g = torch.Generator().manual_seed(3)
     points = torch.rand(2, 1, 80, 3, generator=g, dtype=torch.float64)
     queries = torch.rand(3, 40, 3, generator=g, dtype=torch.float64)
-    dist, idx = knn(queries, points, 4)
+    dist, idx = knn(queries, points, 4, method=method)
     assert dist.shape == idx.shape == (2, 3, 40, 4)
     for a in range(2):
         for b in range(3):
@@ -89,11 +97,12 @@ def test_knn_batches_broadcast():
             np.testing.assert_allclose(dist[a, b].numpy(), d, atol=1e-12)
 
 
-def test_knn_distances_are_differentiable():
+@pytest.mark.parametrize("method", ["torch", "kdtree"])
+def test_knn_distances_are_differentiable(method):
     g = torch.Generator().manual_seed(4)
     points = torch.rand(50, 3, generator=g, dtype=torch.float64)
     queries = torch.rand(10, 3, generator=g, dtype=torch.float64, requires_grad=True)
-    dist, idx = knn(queries, points, 3)
+    dist, idx = knn(queries, points, 3, method=method)
     (grad,) = torch.autograd.grad(dist[:, 0].sum(), queries)
     want = (queries - points[idx[:, 0]]) / dist[:, :1]  # d|q - p|/dq, unit vectors
     torch.testing.assert_close(grad, want.detach())
@@ -107,6 +116,8 @@ def test_knn_errors():
         knn(torch.rand(5, 2), p, 3)
     with pytest.raises(ValueError, match="batch dimensions"):
         knn(torch.rand(2, 5, 3), torch.rand(3, 10, 3), 3)
+    with pytest.raises(ValueError, match="method must be"):
+        knn(q, p, 3, method="ball")
 
 
 # ------------------------------------------------------------------- neighbour features
@@ -280,3 +291,59 @@ def test_decoder_errors(body):
         dec(q, Z, verts, normals, t.knn_idx.float())
     with pytest.raises(ValueError, match="queries must have shape"):
         dec(q[:, :2], Z, verts, normals, t.knn_idx)
+
+
+def _max_step(dec, t, verts, normals, Z, a, b, n):
+    s = torch.linspace(0, 1, n + 1, dtype=torch.float64)[:, None]
+    with torch.no_grad():
+        return float(dec(a + s * (b - a), Z, verts, normals, t.knn_idx).diff().abs().max())
+
+
+@pytest.mark.parametrize("fade", [False, True])
+def test_fade_makes_the_sdf_continuous(body, fade):
+    """Along a 25 cm segment the k-NN set changes many times. Without the fade f(q) jumps
+    there: the largest step between neighbouring samples stays the same when the samples
+    get 4 x closer. With it, f is continuous: the largest step shrinks with the spacing."""
+    t, verts, normals, Z = body
+    dec = _decoder(dataclasses.replace(SMALL, fade=fade))
+    a, b = verts[100], verts[900]
+    coarse, fine = (_max_step(dec, t, verts, normals, Z, a, b, n) for n in (5000, 20000))
+    if fade:
+        assert fine < 0.4 * coarse, (coarse, fine)
+    else:
+        assert fine > 0.8 * coarse > 1e-3, (coarse, fine)  # a jump of millimetres
+
+
+def test_neighbour_fade():
+    d = torch.tensor([[0.0, 0.01, 0.02, 0.04]], dtype=torch.float64)
+    w = neighbour_fade(d, torch.tensor([0.04], dtype=torch.float64))
+    torch.testing.assert_close(w, torch.tensor([[1.0, (1 - 1 / 16) ** 2, 0.5625, 0.0]]).double())
+    feats = torch.randn(1, 4, 3, dtype=torch.float64)
+    pooled = weighted_pooling(feats, torch.zeros(1, 4).double(), w)
+    torch.testing.assert_close(pooled, (w[..., None] * feats).sum(-2) / w.sum())
+    with pytest.raises(ValueError, match="fade must have the shape"):
+        weighted_pooling(feats, torch.zeros(1, 4).double(), w[:, :3])
+
+
+def test_template_prior_starts_from_the_posed_template():
+    """With the prior, an untrained decoder is about the signed distance to the body: its
+    zero level set lies within a few millimetres of the posed template, on both sides."""
+    t = build_template("A", "tutorial")
+    g = torch.Generator().manual_seed(14)
+    quats = quat_from_axis_angle(0.2 * torch.randn(24, 3, generator=g, dtype=torch.float64))
+    verts, normals = pose_template(t, quats, torch.zeros(3, dtype=torch.float64))
+    dec = SDFDecoder(dataclasses.replace(SMALL, k=10, template_prior=True)).double()
+    Z = torch.zeros(t.num_verts, SMALL.feature_channels, dtype=torch.float64)
+    for h in (-0.01, 0.0, 0.02):
+        f = dec(verts + h * normals, Z, verts, normals, t.knn_idx).detach()
+        assert (f - h).median().abs() < 2.5e-3 and (f - h).abs().median() < 3e-3, h
+    q = _queries(verts, 200, seed=15).requires_grad_(True)
+    f = dec(q, Z, verts, normals, t.knn_idx)
+    (grad,) = torch.autograd.grad(f.sum(), q)
+    assert torch.isfinite(grad).all()
+    d = torch.tensor([[0.01, 0.02]], dtype=torch.float64)
+    c = torch.tensor([[1.0, -0.5]], dtype=torch.float64)
+    w = torch.tensor([1 / 2e-4, 1 / 5e-4], dtype=torch.float64)  # fade / (d^2 + eps^2)
+    want = (w * c[0] * d[0]).sum() / w.sum()
+    got = template_plane_distance(d, c, torch.tensor([[1.0, 1.0]]).double())
+    torch.testing.assert_close(got, want[None])

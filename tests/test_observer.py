@@ -209,6 +209,8 @@ def test_bad_inputs_give_clear_errors():
         signed_heights_from_mesh(np.zeros((3, 3)), np.zeros((1, 3), int), 0.3 * n, n, 0.1, 0.0)
     with pytest.raises(ValueError, match="mesh_faces must hold integer indices"):
         signed_heights_from_mesh(np.zeros((3, 3)), np.array([[0, 1, 3]]), 0.3 * n, n)
+    with pytest.raises(ValueError, match="window"):
+        signed_heights_from_mesh(np.zeros((3, 3)), np.zeros((1, 3), int), 0.3 * n, n, window=-1)
 
 
 @pytest.fixture(scope="module")
@@ -251,3 +253,49 @@ def test_mesh_holes_and_wrong_winding_give_h_min(sphere_scan):
     flipped = sphere_scan.faces[:, ::-1]
     h = signed_heights_from_mesh(sphere_scan.vertices, flipped, 0.3 * n, n)
     assert torch.all(h == H_MIN)
+
+
+def sphere_sheets(*radii, inward=()):
+    """One mesh made of concentric icospheres (subdivisions 5, flat faces inside each sphere
+    by < 0.1 mm) of the given radii, wound outwards, and of the radii in ``inward``, wound
+    inwards (a ray from the centre enters there)."""
+    spheres = [(r, False) for r in radii] + [(r, True) for r in inward]
+    verts, faces, start = [], [], 0
+    for r, flip in spheres:
+        s = trimesh.creation.icosphere(subdivisions=5, radius=r)
+        faces.append((s.faces[:, ::-1] if flip else s.faces) + start)
+        verts.append(s.vertices)
+        start += len(s.vertices)
+    return np.concatenate(verts), np.concatenate(faces)
+
+
+def test_mesh_overlapping_sheets_give_their_mean_exit():
+    """Two closed sheets of one sphere 2 mm apart, like two cameras' overlapping depth maps
+    of one surface: the height is the mean of the two exits, r + 1 mm, not the first one. A
+    third sphere 3 cm further out (another surface, beyond the 1 cm window) stays out."""
+    n = unit_dirs(2000).double()
+    v = 0.3 * n
+    two = sphere_sheets(0.33, 0.332)
+    h = signed_heights_from_mesh(*two, v, n)
+    err = h - 0.031
+    assert err.max() < 1e-6 and err.min() > -TOL
+    assert torch.equal(signed_heights_from_mesh(*two, v, n), h)  # deterministic
+    first = signed_heights_from_mesh(*two, v, n, window=0.0)
+    assert (first - 0.03).max() < 1e-6 and (first - 0.03).min() > -TOL
+    three = sphere_sheets(0.33, 0.332, 0.362)
+    assert (signed_heights_from_mesh(*three, v, n) - h).abs().max() < 1e-9
+    # A window wide enough to reach it would average it in: (30 + 32 + 62) / 3 mm.
+    wide = signed_heights_from_mesh(*three, v, n, window=0.04)
+    assert (wide - 0.124 / 3).abs().max() < TOL
+    # The mean of sheets straddling h_max is clipped to h_max.
+    edge = signed_heights_from_mesh(*sphere_sheets(0.379, 0.385), v, n)
+    assert torch.all(edge == 0.08)
+
+
+def test_mesh_exits_behind_an_entry_are_another_part():
+    """Two sheets of the surface, then a 3 mm thin part just outside it (entry at 5 mm, exit
+    at 8 mm, within the window): the part's exit is not averaged in."""
+    n = unit_dirs(2000).double()
+    h = signed_heights_from_mesh(*sphere_sheets(0.33, 0.332, 0.338, inward=(0.335,)), 0.3 * n, n)
+    err = h - 0.031
+    assert err.max() < 1e-6 and err.min() > -TOL

@@ -1,0 +1,232 @@
+"""AutoAvatar = dynamic feature encoder + articulation-aware decoder (paper Sec. 3).
+
+One autoregressive step, with T = 3:
+
+    H_{t-2..t} (T heights), p_{t-2..t+1} (T + 1 poses)
+        --DynamicFeatureEncoder-->  Z_{t+1}  (one feature per template vertex)
+        --SDFDecoder with the template posed at p_{t+1}-->  f_{t+1}(q), an SDF
+        --signed_heights on f_{t+1}-->  H_{t+1}  (fed back: the autoregression)
+
+`AutoAvatar.predict` does the first two arrows and returns a `Prediction`, a callable SDF
+(points (..., N, 3) -> values (..., N)) that also carries the posed body and the features,
+so it can go straight into `losses.igr_losses`, `meshing.extract_mesh` and
+`observer.signed_heights`. `AutoAvatar.heights_from_prediction` is the third arrow.
+
+The posed template is the *fitted* body: a model only ever sees the fitted poses
+(``Sequence.fit_quats``, ``fit_trans``), never the true ones. The template has no personal
+offsets: what sits between it and the subject's surface (the static offsets and the
+dynamics) is for the network to learn, as the paper's SMPL fits carry no personal detail
+beyond the shape parameters.
+
+A pose-only model (``variant="Pose"`` or ``"Pose+dPose"``, Table 1) takes ``H=None``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+
+from data_synth.body import Template, pose_template
+from data_synth.skeleton import PARENTS
+from minimal_autoavatar.decoder import DECODER_SIZES, DecoderConfig, DecoderDetails, SDFDecoder
+from minimal_autoavatar.encoding import DynamicFeatureEncoder, EncoderConfig, encoder_config
+from minimal_autoavatar.geometry import check_shape
+from minimal_autoavatar.observer import H_MAX, H_MIN, signed_heights
+
+__all__ = [
+    "FROZEN_PARTS",
+    "ModelConfig",
+    "model_config",
+    "Prediction",
+    "AutoAvatar",
+]
+
+# Sec. 3.4 (inference): the scans are noisy on the hands and feet and the body fit is
+# poor on the head, so their dynamic features are frozen to those of the first frame.
+FROZEN_PARTS: tuple[str, ...] = ("head", "left_hand", "right_hand", "left_foot", "right_foot")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that shapes an `AutoAvatar` besides its template.
+
+    encoder, decoder: the two halves' configurations; their feature channels must agree.
+    h_min, h_max: the signed-height range, metres (paper: [-2 cm, 8 cm]).
+    height_samples, height_iters: the observer-point search (`observer.signed_heights`).
+    """
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    h_min: float = H_MIN
+    h_max: float = H_MAX
+    height_samples: int = 6
+    height_iters: int = 3
+
+    def __post_init__(self):
+        if self.encoder.feature_channels != self.decoder.feature_channels:
+            raise ValueError(
+                f"the encoder makes {self.encoder.feature_channels} feature channels but the "
+                f"decoder expects {self.decoder.feature_channels}: set both to the same C."
+            )
+        if not self.h_min < 0 < self.h_max:
+            raise ValueError(f"need h_min < 0 < h_max, got [{self.h_min}, {self.h_max}].")
+
+    @property
+    def variant(self) -> str:
+        """The Table 1 name of the encoder's inputs."""
+        e = self.encoder
+        if e.with_heights:
+            return "Ours"
+        return "Pose+dPose" if e.with_pose_derivatives else "Pose"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        d = dict(d)
+        return cls(
+            encoder=EncoderConfig(**d.pop("encoder")),
+            decoder=DecoderConfig(**d.pop("decoder")),
+            **d,
+        )
+
+
+def model_config(
+    variant: str = "Ours", size: str = "tutorial", template_prior: bool = False, **encoder_overrides
+) -> ModelConfig:
+    """The ModelConfig of a Table 1 variant ("Pose", "Pose+dPose", "Ours") at a size
+    ("paper" or "tutorial"). template_prior: the decoder learns the residual from the posed
+    template (`decoder.template_plane_distance`; not in the paper). ``encoder_overrides`` go
+    to `encoding.encoder_config`."""
+    if size not in DECODER_SIZES:
+        raise ValueError(f"size must be one of {list(DECODER_SIZES)}, got {size!r}.")
+    return ModelConfig(
+        encoder=encoder_config(variant, size, **encoder_overrides),
+        decoder=dataclasses.replace(DECODER_SIZES[size], template_prior=template_prior),
+    )
+
+
+class Prediction:
+    """f_{t+1}: the SDF predicted for one frame (or a batch of frames), as a callable.
+
+    ``pred(queries)`` maps (..., N, 3) points in metres to (..., N) signed distances.
+    Attributes: ``Z`` (..., V, C) the features, ``verts`` and ``normals`` (..., V, 3) the
+    fitted body posed at p_{t+1}, ``decoder`` and ``knn_idx``. Differentiable with respect
+    to the queries and the network's parameters.
+    """
+
+    def __init__(self, decoder: SDFDecoder, Z, verts, normals, knn_idx):
+        self.decoder, self.Z, self.verts, self.normals, self.knn_idx = (
+            decoder,
+            Z,
+            verts,
+            normals,
+            knn_idx,
+        )
+
+    def __call__(self, queries: torch.Tensor) -> torch.Tensor:
+        return self.decoder(queries, self.Z, self.verts, self.normals, self.knn_idx)
+
+    def details(self, queries: torch.Tensor) -> DecoderDetails:
+        """The decoder's neighbours, pooling weights and features at the queries."""
+        return self.decoder.forward_with_details(
+            queries, self.Z, self.verts, self.normals, self.knn_idx
+        )
+
+    def bounds(self, margin: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
+        """(min (3,), max (3,)) of the posed body grown by ``margin`` metres (one frame)."""
+        v = self.verts.detach().reshape(-1, 3)
+        return v.min(0).values - margin, v.max(0).values + margin
+
+    def detach(self) -> Prediction:
+        """The same SDF with features that carry no gradient (for evaluation)."""
+        return Prediction(self.decoder, self.Z.detach(), self.verts, self.normals, self.knn_idx)
+
+
+class AutoAvatar(nn.Module):
+    """The model of the paper: ``predict(history) -> SDF`` and the heights of that SDF.
+
+    config: ModelConfig. template: the subject's template body (`data_synth.body.Template`).
+    parents: the kinematic tree (default: the SMPL tree of `data_synth.skeleton`).
+    """
+
+    def __init__(
+        self, config: ModelConfig, template: Template, parents: Sequence[int] = PARENTS
+    ) -> None:
+        super().__init__()
+        if not isinstance(config, ModelConfig):
+            raise TypeError(f"config must be a ModelConfig (model_config()), got {type(config)}.")
+        self.config = config
+        self.template = template
+        self.encoder = DynamicFeatureEncoder(config.encoder, template, parents)
+        self.decoder = SDFDecoder(config.decoder)
+        self.register_buffer("knn_idx", template.knn_idx.clone(), persistent=False)
+        self.register_buffer("frozen_mask", template.part_mask(*FROZEN_PARTS), persistent=False)
+
+    @property
+    def history(self) -> int:
+        """T: the number of past heights a step takes (it takes T + 1 poses)."""
+        return self.config.encoder.history
+
+    @property
+    def uses_heights(self) -> bool:
+        return self.config.encoder.with_heights
+
+    def body(self, quats: torch.Tensor, trans: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The template posed by (fitted) poses: quats (..., 24, 4), trans (..., 3) ->
+        (verts, normals), each (..., V, 3)."""
+        device = self.knn_idx.device
+        return pose_template(self.template, quats.to(device).float(), trans.to(device).float())
+
+    def predict(
+        self,
+        H: torch.Tensor | None,
+        quats: torch.Tensor,
+        trans: torch.Tensor,
+        frozen: torch.Tensor | None = None,
+    ) -> Prediction:
+        """One step: the SDF of frame t+1 from the history.
+
+        H: (..., T, V) signed heights H_{t-T+1} .. H_t, metres (None for a pose-only model).
+        quats: (..., T+1, 24, 4) the fitted poses p_{t-T+1} .. p_{t+1}; trans: (..., T+1, 3).
+        frozen: optional (..., V, C) features whose values on FROZEN_PARTS replace the
+            predicted ones (inference: the features of the first predicted frame).
+        Returns a `Prediction` for frame t+1.
+        """
+        device = self.knn_idx.device
+        T, V = self.history, self.template.num_verts
+        if H is not None:
+            check_shape(
+                "H", H, (T, V), f"Pass the T = {T} previous heights of the V = {V} vertices."
+            )
+            H = H.to(device)
+        Z = self.encoder(H, quats.to(device), trans.to(device))
+        if frozen is not None:
+            if frozen.shape[-2:] != Z.shape[-2:]:
+                raise ValueError(
+                    f"frozen must be features (..., {V}, {Z.shape[-1]}) like Prediction.Z, "
+                    f"got {tuple(frozen.shape)}."
+                )
+            Z = torch.where(self.frozen_mask[:, None], frozen.to(Z), Z)
+        verts, normals = self.body(quats[..., -1, :, :], trans[..., -1, :])
+        return Prediction(self.decoder, Z, verts, normals, self.knn_idx)
+
+    def heights_from_prediction(self, prediction: Prediction) -> torch.Tensor:
+        """H_{t+1} (..., V), metres, detached: the observer-point search on the predicted SDF
+        along the normals of the posed body (no backpropagation through time)."""
+        c = self.config
+        with torch.no_grad():
+            return signed_heights(
+                prediction.detach(),
+                prediction.verts.detach(),
+                prediction.normals.detach(),
+                h_min=c.h_min,
+                h_max=c.h_max,
+                n_samples=c.height_samples,
+                n_iters=c.height_iters,
+            )

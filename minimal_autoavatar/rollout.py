@@ -1,0 +1,221 @@
+"""Autoregressive rollout (paper Sec. 3.4, inference): animate a body from poses alone.
+
+Given the fitted poses of a sequence and a start frame a, the model predicts frame a from
+the heights of frames a-T .. a-1, measures the heights of its own prediction, and goes on:
+
+    H_{a-T..a-1} -> f_a -> H_a -> f_{a+1} -> H_{a+1} -> ...
+
+The first T heights come from the ground truth (the heights measured on the raw scans,
+``Sequence.gt_heights``), or, when there is none, from a pose-only model (``init_model``,
+Table 1's "Pose" or "Pose+dPose", which needs no heights): each of the first T frames is
+its prediction, measured by the same observer-point search.
+
+The dynamic features of the head, hands and feet (`model.FROZEN_PARTS`) are frozen to those
+of the first predicted frame, as in the paper (scans are noisiest there and the fit of the
+head is poor). Nothing is differentiated: a rollout runs under ``torch.no_grad()``.
+
+Command line: ``python -m minimal_autoavatar rollout --checkpoint models/tutorial.pt
+--motion one_leg_loose`` writes one PLY per frame and a GIF of the rollout beside the true
+surface.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from minimal_autoavatar.geometry import check_shape
+from minimal_autoavatar.meshing import extract_mesh
+from minimal_autoavatar.model import AutoAvatar, Prediction
+
+__all__ = [
+    "RolloutResult",
+    "rollout_step",
+    "initial_heights",
+    "rollout",
+    "predicted_mesh",
+    "write_rollout",
+]
+
+
+@dataclass
+class RolloutResult:
+    """What `rollout` produced.
+
+    frames: the predicted frame indices a, a+1, ... (into the pose arrays).
+    heights: (n, V) the heights of each predicted frame, metres.
+    history: (T, V) the heights the rollout started from.
+    meshes: (verts (M, 3), faces (K, 3)) per predicted frame, when meshes were requested.
+    """
+
+    frames: list[int]
+    heights: torch.Tensor
+    history: torch.Tensor
+    meshes: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+
+
+def rollout_step(
+    model: AutoAvatar,
+    H: torch.Tensor,
+    quats: torch.Tensor,
+    trans: torch.Tensor,
+    frozen: torch.Tensor | None = None,
+) -> tuple[Prediction, torch.Tensor]:
+    """One autoregressive step: (prediction of frame t+1, the new history).
+
+    H: (T, V) heights H_{t-T+1} .. H_t. quats (T+1, 24, 4), trans (T+1, 3): poses
+    p_{t-T+1} .. p_{t+1}. frozen: features to keep on the frozen parts (or None).
+    Returns the `Prediction` f_{t+1} and (T, V) heights H_{t-T+2} .. H_{t+1}: the oldest
+    height dropped, the measured H_{t+1} appended.
+    """
+    with torch.no_grad():
+        pred = model.predict(H, quats, trans, frozen=frozen)
+        h = model.heights_from_prediction(pred)
+    return pred, torch.cat((H[1:], h[None]), dim=0)
+
+
+def _window(x: torch.Tensor, stop: int, length: int) -> torch.Tensor:
+    """x[stop - length : stop], the first entry repeated where the window starts before 0."""
+    idx = torch.arange(stop - length, stop).clamp_min(0)
+    return x[idx]
+
+
+def initial_heights(
+    init_model: AutoAvatar, quats: torch.Tensor, trans: torch.Tensor, start: int, history: int
+) -> torch.Tensor:
+    """(history, V) heights of frames start-history .. start-1 from a pose-only model.
+
+    Each frame is predicted from its own pose history (frames before 0 repeat frame 0, a
+    body at rest before the sequence starts) and measured by the observer-point search.
+    """
+    if init_model.uses_heights:
+        raise ValueError(
+            "init_model must be a pose-only model (variant 'Pose' or 'Pose+dPose', which take "
+            "no heights); this one needs heights itself."
+        )
+    T = init_model.history
+    out = []
+    with torch.no_grad():
+        for a in range(start - history, start):
+            pred = init_model.predict(
+                None, _window(quats, a + 1, T + 1), _window(trans, a + 1, T + 1)
+            )
+            out.append(init_model.heights_from_prediction(pred))
+    return torch.stack(out)
+
+
+def predicted_mesh(
+    pred: Prediction, resolution: int = 128, margin: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
+    """The zero level set of a one-frame prediction: coarse-to-fine marching cubes in the
+    posed body's box grown by ``margin`` metres (`meshing.extract_mesh`)."""
+    lo, hi = pred.bounds(margin)
+    return extract_mesh(pred.detach(), (lo.cpu().numpy(), hi.cpu().numpy()), resolution)
+
+
+def rollout(
+    model: AutoAvatar,
+    quats: torch.Tensor,
+    trans: torch.Tensor,
+    start: int,
+    n_steps: int,
+    history: torch.Tensor | None = None,
+    init_model: AutoAvatar | None = None,
+    freeze: bool = True,
+    mesh_resolution: int | None = None,
+    callback: Callable[[int, Prediction, torch.Tensor], None] | None = None,
+    progress: bool = False,
+) -> RolloutResult:
+    """Roll the model out for ``n_steps`` frames from frame ``start``.
+
+    quats: (F, 24, 4), trans: (F, 3): the fitted poses of the whole sequence.
+    start: the first predicted frame a; T <= a and a + n_steps <= F.
+    history: (T, V) the heights of frames a-T .. a-1 (e.g. ``seq.gt_heights[a-T:a]``); or
+        None, and then ``init_model`` (pose-only) makes them.
+    freeze: keep the features of FROZEN_PARTS at those of the first predicted frame.
+    mesh_resolution: when given, a mesh per predicted frame at this resolution.
+    callback: called as callback(frame, prediction, heights) after every step.
+    Returns a `RolloutResult`.
+    """
+    check_shape("quats", quats, (-1, 24, 4), "Pass the sequence's fitted poses (F, 24, 4).")
+    check_shape("trans", trans, (-1, 3), "Pass the sequence's root translations (F, 3).")
+    T, F = model.history, quats.shape[0]
+    if trans.shape[0] != F:
+        raise ValueError(f"quats has {F} frames but trans has {trans.shape[0]}.")
+    if not (T <= start and n_steps >= 1 and start + n_steps <= F):
+        raise ValueError(
+            f"need {T} <= start (T frames of history) and start + n_steps <= {F} frames, with "
+            f"n_steps >= 1; got start={start}, n_steps={n_steps}."
+        )
+    if not model.uses_heights:
+        raise ValueError("model takes no heights, so it has nothing to roll out: use predict().")
+    V = model.template.num_verts
+    if history is None:
+        if init_model is None:
+            raise ValueError(
+                "pass history (T, V) ground-truth heights, or init_model, a pose-only model "
+                "that predicts them from poses."
+            )
+        history = initial_heights(init_model, quats, trans, start, T)
+    check_shape("history", history, (V,), f"Pass the (T, {V}) heights before the start frame.")
+    if history.shape[0] != T:
+        raise ValueError(f"history must hold T = {T} frames of heights, got {history.shape[0]}.")
+    device = model.knn_idx.device
+    H = history.to(device).float()
+    result = RolloutResult(frames=[], heights=torch.empty(0, V), history=H.cpu())
+    frozen = None
+    steps = range(start, start + n_steps)
+    if progress:
+        from tqdm.auto import tqdm
+
+        steps = tqdm(steps, desc="rollout", unit="frame")
+    heights = []
+    for a in steps:
+        pred, H = rollout_step(model, H, quats[a - T : a + 1], trans[a - T : a + 1], frozen)
+        if freeze and frozen is None:
+            frozen = pred.Z.detach()
+        result.frames.append(a)
+        heights.append(H[-1].cpu())
+        if mesh_resolution is not None:
+            result.meshes.append(predicted_mesh(pred, mesh_resolution))
+        if callback is not None:
+            callback(a, pred, H[-1])
+    result.heights = torch.stack(heights)
+    return result
+
+
+def write_rollout(
+    result: RolloutResult,
+    out: Path,
+    truth: np.ndarray | None = None,
+    faces: np.ndarray | None = None,
+    fps: float = 20.0,
+) -> list[Path]:
+    """PLY files ``frame_XXXX.ply`` of the predicted meshes, and ``rollout.gif``: the
+    rollout beside the true surface (truth (n, V, 3) with the template's faces) when given.
+    Returns the written paths."""
+    import trimesh
+
+    from minimal_autoavatar import viz
+
+    if not result.meshes:
+        raise ValueError("the rollout has no meshes: run rollout(..., mesh_resolution=128).")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for a, (v, f) in zip(result.frames, result.meshes, strict=True):
+        p = out / f"frame_{a:04d}.ply"
+        trimesh.Trimesh(v, f, process=False).export(p)
+        paths.append(p)
+    sequences, faces_list = [list(result.meshes)], [None]
+    titles = ["rollout (prediction)"]
+    if truth is not None:
+        sequences.append(np.asarray(truth))
+        faces_list.append(faces)
+        titles.append("true surface")
+    paths.append(viz.animate(sequences, faces_list, out / "rollout.gif", fps=fps, titles=titles))
+    return paths

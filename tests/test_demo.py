@@ -1,0 +1,20 @@
+"""The README's main command runs every stage end to end (here in fast mode: the tiny
+dataset and a model trained on the spot; `make demo` uses the shipped model)."""
+
+from __future__ import annotations
+
+import imageio.v2 as imageio
+import trimesh
+
+from minimal_autoavatar.__main__ import main
+
+
+def test_demo_runs_every_stage(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("AUTOAVATAR_FAST", "1")
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    for step in ("[1/4] dataset", "[2/4]", "[3/4] rollout", "[4/4] metrics", "true surface"):
+        assert step in out, step
+    plys = sorted((tmp_path / "rollout").glob("frame_*.ply"))
+    assert len(plys) == 8 and len(trimesh.load(plys[0]).faces) > 100
+    assert len(imageio.mimread(tmp_path / "rollout" / "rollout.gif")) == 8

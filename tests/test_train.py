@@ -1,0 +1,150 @@
+"""Two-stage training: the frames it draws, the rollout step, checkpoints, resuming."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import pytest
+import torch
+
+from data_synth.dataset import Dataset
+from minimal_autoavatar import train as TR
+from minimal_autoavatar.model import AutoAvatar
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return Dataset("tiny")
+
+
+@pytest.fixture(scope="module")
+def run(tiny, tmp_path_factory):
+    """The tiny config trained to its end once."""
+    out = tmp_path_factory.mktemp("run")
+    return TR.train("tiny", out=out, progress=False), out
+
+
+def test_configs_round_trip_and_paper_numbers():
+    for name, cfg in TR.CONFIGS.items():
+        assert TR.TrainConfig.from_dict(cfg.to_dict()) == cfg, name
+    paper = TR.CONFIGS["paper"]
+    s1, s2 = paper.stages
+    assert (s1.iterations, s1.lr, s1.rollout) == (90_000, 1e-4, 1)
+    assert (s2.iterations, s2.lr, s2.rollout) == (7_500, 1e-5, 2)
+    assert (s1.sampling.n_surface, s1.sampling.n_near, s1.sampling.n_box) == (10000, 10000, 2000)
+    assert (s2.sampling.n_surface, s2.sampling.n_near, s2.sampling.n_box) == (1000, 1000, 500)
+    assert paper.model.encoder.uv_resolution == 256 and paper.model.decoder.k == 20
+    with pytest.raises(ValueError, match="config must be one of"):
+        TR.get_config("huge")
+
+
+def test_frames_stay_inside_training_clips(tiny):
+    frames = TR.Frames(tiny, "B", history=3)
+    clips = {c.motion: c for c in frames.clips}
+    for rollout in (1, 2):
+        pairs = frames.pairs(rollout)
+        for motion, u in pairs:
+            c = clips[motion]
+            assert c.start + 3 <= u and u + rollout <= c.stop
+        per_clip = sum(c.n_frames - 3 - rollout + 1 for c in frames.clips)
+        assert len(pairs) == per_clip
+    assert all(c.subject == "B" for c in frames.clips)
+    assert "one_leg_jump" not in clips  # the extrapolation motion is never trained on
+    with pytest.raises(ValueError, match="subject must be one of"):
+        TR.Frames(tiny, "Z", 3)
+
+
+def test_second_rollout_step_is_fed_the_models_own_detached_heights(tiny, monkeypatch):
+    cfg = TR.get_config("tiny")
+    torch.manual_seed(0)
+    model = AutoAvatar(cfg.model, tiny.template("B"))
+    seq = tiny.sequence("B", "jumping_jacks")
+    fed, own = [], []
+    real_predict, real_heights = model.predict, model.heights_from_prediction
+
+    def predict(H, quats, trans, frozen=None):
+        fed.append(H.clone())
+        return real_predict(H, quats, trans, frozen)
+
+    def heights(pred):
+        own.append(real_heights(pred))
+        return own[-1]
+
+    monkeypatch.setattr(model, "predict", predict)
+    monkeypatch.setattr(model, "heights_from_prediction", heights)
+    u = 10
+    terms = TR.training_step(model, seq, u, cfg.stages[1], torch.Generator().manual_seed(0))
+    assert len(fed) == 2 and len(own) == 1
+    torch.testing.assert_close(fed[0], seq.gt_heights[u - 3 : u])  # step 1: ground truth
+    torch.testing.assert_close(fed[1][:2], seq.gt_heights[u - 2 : u])  # step 2: shifted ...
+    torch.testing.assert_close(fed[1][2], own[0])  # ... and the model's own prediction
+    assert not fed[1].requires_grad
+    assert set(terms) == {"L_s", "L_n", "L_igr", "L_o", "total"} and terms["total"].requires_grad
+
+
+def test_training_writes_log_and_checkpoint(run, tiny):
+    path, out = run
+    cfg = TR.get_config("tiny")
+    with (out / "log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == sum(s.iterations for s in cfg.stages)
+    assert [int(r["stage"]) for r in rows] == [1] * 6 + [2] * 2
+    assert all(torch.isfinite(torch.tensor(float(r["total"]))) for r in rows)
+    state = torch.load(path, weights_only=True)  # plain data and tensors only
+    assert state["stage"] == len(cfg.stages) and state["iteration"] == 0
+    assert state["dataset"] == {"preset": "tiny", "manifest_hash": tiny.manifest_hash}
+    assert state["code_version"] == TR.code_version()
+    model, meta = TR.load_model(path, tiny)
+    assert not model.training and "model" not in meta
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(v, state["model"][k])
+    assert not (out / "checkpoint.pt.tmp").exists()
+
+
+def test_resuming_gives_the_uninterrupted_result(run, tmp_path):
+    path, _ = run
+    # interrupted twice (inside stage 1 and inside stage 2), resumed each time
+    TR.train("tiny", out=tmp_path, progress=False, stop_after=3)
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["iteration"] == 3
+    TR.train("tiny", out=tmp_path, progress=False, stop_after=4)
+    TR.train("tiny", out=tmp_path, progress=False)
+    want = torch.load(path, weights_only=True)["model"]
+    got = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["model"]
+    for k in want:
+        torch.testing.assert_close(got[k], want[k], rtol=0, atol=1e-6)
+    with (tmp_path / "log.csv").open() as f:
+        assert len(list(csv.DictReader(f))) == 8  # no duplicated rows
+
+
+def test_interrupted_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    path = tmp_path / "checkpoint.pt"
+    TR.save_checkpoint(path, {"format": TR.CHECKPOINT_FORMAT, "x": torch.ones(3)})
+
+    def broken_save(obj, f):
+        open(f, "wb").write(b"half a file")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(KeyboardInterrupt):
+        TR.save_checkpoint(path, {"format": TR.CHECKPOINT_FORMAT, "x": torch.zeros(3)})
+    assert torch.equal(TR.load_checkpoint(path)["x"], torch.ones(3))
+
+
+def test_mismatches_are_refused_with_a_message(run, tiny, tmp_path, monkeypatch):
+    path, out = run
+    other = dataclasses.replace(TR.get_config("tiny"), seed=1)
+    with pytest.raises(TR.CheckpointError, match="another configuration"):
+        TR.train(other, out=out, progress=False)
+    monkeypatch.setitem(tiny.__dict__, "manifest_hash", "0123456789abcdef")
+    with pytest.raises(TR.CheckpointError, match="manifest 0123456789abcdef"):
+        TR.load_model(path, tiny)
+    monkeypatch.undo()
+    monkeypatch.setattr(TR, "code_version", lambda: "0.0.0+changed")
+    with pytest.warns(UserWarning, match="network code has changed"):
+        TR.load_model(path, tiny)
+    with pytest.raises(TR.CheckpointError, match="no checkpoint at"):
+        TR.load_checkpoint(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(TR.CheckpointError, match="not a readable checkpoint"):
+        TR.load_checkpoint(tmp_path / "junk.pt")
