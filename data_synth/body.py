@@ -810,27 +810,48 @@ def _charts(verts: np.ndarray, faces: np.ndarray, face_label: np.ndarray):
     return done
 
 
-def _skyline_pack(sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+def _skyline_pack(
+    sizes: np.ndarray, max_height: float = np.inf
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Bottom-left packing of rectangles (n, 2) = (w, h), in order, into a unit-wide strip.
 
     Each rectangle goes, upright or turned 90 degrees, where its top ends lowest on the
-    skyline of those already placed. Returns (corner (n, 2), turned (n,) bool, height).
+    skyline of those already placed (the leftmost such place, upright first on a tie).
+    Returns (corner (n, 2), turned (n,) bool, height). The skyline never comes down, so
+    once it rises above ``max_height`` the packing stops and the height is inf.
     """
     sky = [(0.0, 1.0, 0.0)]  # (x, width, y) segments covering [0, 1]
     pos, turned = np.zeros_like(sizes), np.zeros(len(sizes), dtype=bool)
+    peak = 0.0
     for r, (w0, h0) in enumerate(sizes):
+        seg = np.array(sky)
+        sx, sy = seg[:, 0], seg[:, 2]
+        end = sx + seg[:, 1]
         best = None
-        for turn, (w, h) in ((False, (w0, h0)), (True, (h0, w0))):
-            for x, _, _ in sky:
-                if x + w > 1.0 + 1e-12:
-                    break
-                y = max(sy for sx, sw, sy in sky if sx < x + w - 1e-12 and sx + sw > x + 1e-12)
-                if best is None or (y + h, x) < (best[0], best[1]):
-                    best = (y + h, x, y, w, turn)
+        for turn, w, h in ((False, w0, h0), (True, h0, w0)):
+            # Candidates: the segment starts x (increasing) with x + w <= 1 ...
+            fits = ~(sx + w > 1.0 + 1e-12)
+            x = sx[: len(sx) if fits.all() else int(np.argmin(fits))]
+            if len(x) == 0:
+                continue
+            # ... resting on the highest segment that overlaps [x, x + w).
+            over = (sx < (x + w - 1e-12)[:, None]) & (end > (x + 1e-12)[:, None])
+            if not over.any(axis=1).all():
+                raise ValueError("a skyline segment overlaps no segment: degenerate sizes")
+            y = np.where(over, sy, -np.inf).max(axis=1)
+            top = y + h
+            # The lowest top, then the leftmost x: the first candidate with both.
+            k = np.flatnonzero(top == top.min())
+            k = k[np.argmin(x[k])]
+            if best is None or (top[k], x[k]) < (best[0], best[1]):
+                best = (top[k], x[k], y[k], w, turn)
         if best is None:
             return pos, turned, np.inf
         top, x, y, w, turn = best
         pos[r], turned[r] = (x, y), turn
+        peak = max(peak, top)
+        if peak > max_height:
+            return pos, turned, np.inf
         new = []
         for sx, sw, sy in sky:  # cut the covered span out of the skyline
             if sx < x:
@@ -869,7 +890,7 @@ def _uv_atlas(verts: np.ndarray, faces: np.ndarray, face_label: np.ndarray):
     lo, hi = 0.0, 1.0 / np.sqrt(np.sum(sizes.prod(axis=1)))
     for _ in range(30):
         mid = 0.5 * (lo + hi)
-        height = _skyline_pack(sizes[order] * mid + _UV_MARGIN)[2]
+        height = _skyline_pack(sizes[order] * mid + _UV_MARGIN, max_height=1.0)[2]
         lo, hi = (mid, hi) if height <= 1.0 else (lo, mid)
     pos, turned, _ = _skyline_pack(sizes[order] * lo + _UV_MARGIN)
     offset, turn = np.zeros_like(sizes), np.zeros(len(sizes), dtype=bool)

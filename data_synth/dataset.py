@@ -247,9 +247,11 @@ def generate_sequence(
         skinned, normals = pose_template(template, mot.local_quats, mot.root_trans, offsets)
         dynamic = simulate(skinned, normals, tissue_params(template, subj), fps=config.fps)
         # Stored as float32; the true surface is computed from exactly what is stored so
-        # that Dataset.scan() regenerates this build's scans bit for bit.
+        # that Dataset.scan() regenerates this build's scans bit for bit. It is
+        # true_surface_from(template, offsets, mot.local_quats, mot.root_trans, dynamic),
+        # whose posing is the one just done (same inputs, same bits): not done twice.
         dynamic = torch.as_tensor(dynamic, dtype=torch.float32)
-        true_verts = true_surface_from(template, offsets, mot.local_quats, mot.root_trans, dynamic)
+        true_verts = skinned + dynamic[..., None] * normals
         fit_verts, fit_normals = pose_template(template, fit_q, fit_t)
     faces = template.faces.numpy()
     n, s = config.n_frames, config.n_surface_samples
@@ -345,10 +347,16 @@ def _write_sequence(
     _write_npz(folder / subject / f"{motion}.npz", arrays)
 
 
-def build(preset: str = "tutorial", root: str | Path | None = None, quiet: bool = False) -> Path:
+def build(
+    preset: str = "tutorial",
+    root: str | Path | None = None,
+    quiet: bool = False,
+    workers: int | None = None,
+) -> Path:
     """Generate a preset's dataset under ``root``; returns the preset's folder.
 
-    Deterministic: the same preset and code write byte-identical files.
+    Deterministic: the same preset and code write byte-identical files, whatever the
+    number of ``workers`` (processes; default: one per core, one for small presets).
     """
     config = get_config(preset)
     folder = Path(root or default_root()) / preset
@@ -363,7 +371,9 @@ def build(preset: str = "tutorial", root: str | Path | None = None, quiet: bool 
     total = len(jobs) * config.n_frames
     # Sequences are independent: one process per core, each single-threaded (BLAS and
     # torch threads would only compete for the same cores). Small builds stay in-process.
-    workers = 1 if total < 1000 else min(len(jobs), os.cpu_count() or 1)
+    if workers is None:
+        workers = 1 if total < 1000 else os.cpu_count() or 1
+    workers = max(1, min(workers, len(jobs)))
     threads = torch.get_num_threads()
     with tqdm(total=total, desc=f"building {preset}", unit="frame", disable=quiet) as bar:
         if workers == 1:
@@ -383,13 +393,8 @@ def build(preset: str = "tutorial", root: str | Path | None = None, quiet: bool 
                 # and handed to every job of its subject (otherwise every worker builds
                 # every subject's template).
                 sizes = [config.template_size] * len(config.subjects)
-                templates = dict(
-                    zip(
-                        config.subjects,
-                        pool.map(build_template, config.subjects, sizes),
-                        strict=True,
-                    )
-                )
+                built = pool.map(build_template, config.subjects, sizes)
+                templates = dict(zip(config.subjects, built, strict=True))
                 # Longest first (the cost of a frame grows with the template), so that the
                 # workers finish together; a stable sort keeps the order of equal jobs.
                 order = sorted(jobs, key=lambda job: -templates[job[0]].num_verts)

@@ -32,8 +32,9 @@ import trimesh
 try:  # trimesh's ray casting backend, when it is installed (see _first_hits)
     from embreex import rtcore_scene as _embree_scene
     from embreex.mesh_construction import TriangleMesh as _EmbreeTriangles
+    from embreex.rtcore import EmbreeDevice as _embree_device
 except ImportError:  # pragma: no cover - trimesh then casts rays in numpy
-    _embree_scene = _EmbreeTriangles = None
+    _embree_scene = _EmbreeTriangles = _embree_device = None
 
 __all__ = [
     "ScannerConfig",
@@ -282,7 +283,7 @@ def _depth_gradients(depth, valid, config):
     # Gather the windows through flat indices into the padded maps: one fancy index, (N, K).
     rows, cols = depth.shape[1] + 2 * r, depth.shape[2] + 2 * r
     centre = (c_idx * rows + i_idx + r) * cols + j_idx + r
-    zo = zp.ravel()[centre[:, None] + di * cols + dj]
+    zo = zp.ravel().take(centre[:, None] + di * cols + dj)
     step = np.maximum(np.abs(di), np.abs(dj))
     limit = (pixel_footprint(zc, config) * config.max_jump_pixels)[:, None] * step
     # Fit depth relative to the centre pixel: keeps the moment sums well conditioned.
@@ -306,24 +307,29 @@ def _depth_gradients(depth, valid, config):
 def _triangulate(index, depth, config) -> np.ndarray:
     """Pixel-grid triangles of every camera. index: (C, H, W) int, point index or -1;
     depth: (C, H, W) metres. Returns (Fs, 3) int32, counter-clockwise seen from the camera."""
-    a, b = index[:, :-1, :-1], index[:, :-1, 1:]  # a b   one quad of the grid
-    c, d = index[:, 1:, :-1], index[:, 1:, 1:]  #    c d
-    za, zb, zc, zd = depth[:, :-1, :-1], depth[:, :-1, 1:], depth[:, 1:, :-1], depth[:, 1:, 1:]
-    va, vb, vc, vd = a >= 0, b >= 0, c >= 0, d >= 0
+    valid = index >= 0
+    va, vb = valid[:, :-1, :-1], valid[:, :-1, 1:]  # a b   one quad of the grid
+    vc, vd = valid[:, 1:, :-1], valid[:, 1:, 1:]  #    c d
     # A full quad is split along b-c; a quad with one corner missing keeps the other three.
     candidates = (
-        ((a, c, b), (za, zc, zb), va & vb & vc),
-        ((c, d, b), (zc, zd, zb), vb & vc & vd),
-        ((a, c, d), (za, zc, zd), va & vc & vd & ~vb),
-        ((a, d, b), (za, zd, zb), va & vb & vd & ~vc),
+        ("acb", va & vb & vc),
+        ("cdb", vb & vc & vd),
+        ("acd", va & vc & vd & ~vb),
+        ("adb", va & vb & vd & ~vc),
     )
+    height, width = index.shape[1:]
+    flat_index, flat_depth = index.ravel(), depth.ravel()
     tris = []
-    for corners, zs, present in candidates:
-        z0, z1, z2 = (zi[present] for zi in zs)
+    for corners, present in candidates:
+        # The corners of the present quads (c, i, j) in the flattened maps, in quad order.
+        cam, i, j = np.nonzero(present)
+        a = (cam * height + i) * width + j
+        at = {"a": a, "b": a + 1, "c": a + width, "d": a + width + 1}
+        z0, z1, z2 = (flat_depth.take(at[k]) for k in corners)
         limit = pixel_footprint((z0 + z1 + z2) / 3, config) * config.max_jump_pixels
         spread = np.maximum(np.maximum(z0, z1), z2) - np.minimum(np.minimum(z0, z1), z2)
         smooth = spread <= limit
-        tris.append(np.stack([ci[present][smooth] for ci in corners], axis=-1))
+        tris.append(np.stack([flat_index.take(at[k][smooth]) for k in corners], axis=-1))
     return np.concatenate(tris).astype(np.int32)
 
 
@@ -337,38 +343,38 @@ def _coverage(verts, faces, origins, forward, right, up, offset, config) -> np.n
     camera (its projection is unbounded): then every ray is cast.
     """
     height, width = config.image_size
+    n_cam = len(origins)
     focal = (height / 2) / math.tan(config.fov_y / 2)
-    rel = verts[None] - origins[:, None]  # (C, V, 3)
-    depth = np.einsum("cvk,ck->cv", rel, forward)
+    axes = np.concatenate((forward, right, up))  # (3C, 3)
+    proj = verts @ axes.T - np.einsum("ck,ck->c", np.tile(origins, (3, 1)), axes)  # (V, 3C)
+    depth = proj[:, :n_cam]
     if not (depth > 1e-6).all():
         return None
-    # Continuous pixel coordinates of the vertices: pixel (i, j) looks at x = (j + 0.5 -
-    # width / 2 + offset_j) / focal, y = -(i + 0.5 - height / 2 + offset_i) / focal.
-    col = np.einsum("cvk,ck->cv", rel, right) / depth * focal + (width / 2 - 0.5 - offset[:, 1:2])
-    row = np.einsum("cvk,ck->cv", rel, up) / depth * -focal + (height / 2 - 0.5 - offset[:, 0:1])
-    tc, tr = col[:, faces], row[:, faces]  # (C, F, 3)
-    j0 = np.clip(np.floor(tc.min(axis=2)) - 1, 0, width).astype(np.int64)
-    j1 = np.clip(np.ceil(tc.max(axis=2)) + 2, 0, width).astype(np.int64)  # exclusive
-    i0 = np.clip(np.floor(tr.min(axis=2)) - 1, 0, height).astype(np.int64)
-    i1 = np.clip(np.ceil(tr.max(axis=2)) + 2, 0, height).astype(np.int64)
-    keep = (j0 < j1) & (i0 < i1)
-    cam = np.broadcast_to(np.arange(len(origins))[:, None], keep.shape)[keep]
-    j0, j1, i0, i1 = j0[keep], j1[keep], i0[keep], i1[keep]
-    # +1 at the box's top-left corner, -1 right of it and below it, +1 diagonally past it:
-    # the 2-D cumulative sum counts the boxes over each pixel.
-    stride = (height + 1) * (width + 1)
-    corner = np.concatenate(
-        (
-            cam * stride + i0 * (width + 1) + j0,
-            cam * stride + i0 * (width + 1) + j1,
-            cam * stride + i1 * (width + 1) + j0,
-            cam * stride + i1 * (width + 1) + j1,
-        )
-    )
-    sign = np.repeat(np.array([1.0, -1.0, -1.0, 1.0]), len(cam))
-    count = np.bincount(corner, sign, len(origins) * stride).reshape(-1, height + 1, width + 1)
-    return count.cumsum(axis=1).cumsum(axis=2)[:, :height, :width] > 0.5
+    # Pixel coordinates of the vertices: pixel (i, j) looks along x = (j + 0.5 - width / 2
+    # + offset_j) / focal, y = -(i + 0.5 - height / 2 + offset_i) / focal.
+    col = proj[:, n_cam : 2 * n_cam] / depth * focal + (width / 2 - 0.5 - offset[:, 1])
+    row = proj[:, 2 * n_cam :] / depth * -focal + (height / 2 - 0.5 - offset[:, 0])
+    bounds = []
+    for coord, size in ((col, width), (row, height)):
+        c0, c1, c2 = (np.take(coord, faces[:, k], axis=0) for k in range(3))  # (F, C)
+        lo = np.minimum(np.minimum(c0, c1), c2) - 1.0  # first pixel, after truncation
+        hi = np.maximum(np.maximum(c0, c1), c2) + 2.0  # one past the last pixel
+        bounds += [np.minimum(np.maximum(b, 0.0), size).astype(np.int64) for b in (lo, hi)]
+    j0, j1, i0, i1 = bounds
+    # +1 at each box's first pixel, -1 past it along each axis, +1 past both: the 2-D
+    # cumulative sum counts the boxes over every pixel.
+    cam = np.arange(n_cam) * ((height + 1) * (width + 1))
+    r0, r1 = i0 * (width + 1) + cam, i1 * (width + 1) + cam
+    corner = np.concatenate((r0 + j0, r0 + j1, r1 + j0, r1 + j1), axis=None)
+    sign = np.repeat(np.array([1.0, -1.0, -1.0, 1.0]), j0.size)
+    count = np.bincount(corner, sign, n_cam * (height + 1) * (width + 1))
+    count = count.reshape(n_cam, height + 1, width + 1).cumsum(axis=1).cumsum(axis=2)
+    return count[:, :height, :width] > 0.5
 
+
+# Below this many rays in the bounding boxes, finding the ones that can hit costs more than
+# casting them all (e.g. the tiny preset's 64 x 48 images).
+_MIN_RAYS_TO_CULL = 20000
 
 # Template faces as embree wants them (see _first_hits), per face array: a frame's scan
 # reuses the faces of the previous frames.
@@ -379,9 +385,7 @@ def _face_tuples(faces: np.ndarray) -> np.ndarray:
     key = faces.tobytes()
     if key not in _FACE_TUPLES:
         tuples = np.empty(len(faces), dtype=object)
-        tuples[:] = list(
-            zip(*(faces[:, i].astype(np.int32).tolist() for i in range(3)), strict=True)
-        )
+        tuples[:] = [tuple(f) for f in faces.astype(np.int32).tolist()]
         _FACE_TUPLES[key] = tuples
         if len(_FACE_TUPLES) > 8:
             _FACE_TUPLES.popitem(last=False)
@@ -389,27 +393,57 @@ def _face_tuples(faces: np.ndarray) -> np.ndarray:
     return _FACE_TUPLES[key]
 
 
-def _first_hits(mesh: trimesh.Trimesh, origins, directions) -> tuple[np.ndarray, np.ndarray]:
-    """(triangle, ray) of every ray that hits ``mesh``: exactly what
-    ``mesh.ray.intersects_id(origins, directions, multiple_hits=False)`` returns.
+_DEVICE = None  # one embree device per process, for every scene (creating one costs time)
+
+
+def _trimesh_scale(verts: np.ndarray, faces: np.ndarray) -> float:
+    """``trimesh.Trimesh(verts, faces, process=False).scale``, without the Trimesh: the
+    diagonal of the bounding box of the vertices that faces use (1 if that is ~0)."""
+    referenced = np.zeros(len(verts), dtype=bool)
+    referenced[faces] = True
+    used = verts[referenced]
+    extents = np.ptp(np.array([used.min(axis=0), used.max(axis=0)]), axis=0)
+    scale = float((extents**2).sum() ** 0.5)
+    return 1.0 if scale < trimesh.tol.zero else scale
+
+
+def _face_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``trimesh.Trimesh(verts, faces, process=False).face_normals``, without the Trimesh:
+    unit normals of the faces, zero for a degenerate face."""
+    tris = verts[faces]
+    unit, valid = trimesh.triangles.normals(triangles=tris, crosses=trimesh.triangles.cross(tris))
+    if valid.all():
+        return unit
+    normals = np.zeros((len(tris), 3))
+    normals[valid] = unit
+    return normals
+
+
+def _first_hits(verts, faces, origins, directions) -> tuple[np.ndarray, np.ndarray]:
+    """(triangle, ray) of every ray that hits the mesh (verts (V, 3) float64, faces (F, 3)):
+    exactly what ``trimesh.Trimesh(verts, faces, process=False).ray.intersects_id(origins,
+    directions, multiple_hits=False)`` returns.
 
     With embree this is trimesh's own embree path (``trimesh.ray.ray_pyembree``), step for
     step: the same float32 scene (vertices moved to their minimum and scaled to a 100-unit
-    box), the same unit float32 rays, the same query. Only the copy of the mesh into
-    embree is faster: embreex copies it element by element through Python indexing, which
-    is cheaper on Python floats and on a cached array of face tuples than on numpy arrays
-    (the stored values are the same float32 numbers and int32 indices).
-    tests/test_scanner.py checks the result against trimesh's.
+    box), the same unit float32 rays, the same query. It is only faster: no Trimesh and its
+    caches, one embree device for all scenes, and a faster copy of the mesh into embree,
+    which embreex makes element by element through Python indexing, cheaper on Python
+    floats and a cached array of face tuples than on numpy arrays (the stored values are
+    the same float32 numbers and int32 indices). tests/test_scanner.py compares the two.
     """
+    global _DEVICE
     if _embree_scene is None or not trimesh.ray.has_embree:
+        mesh = trimesh.Trimesh(verts, faces, process=False)
         tri, ray = mesh.ray.intersects_id(origins, directions, multiple_hits=False)
         return np.asarray(tri), np.asarray(ray)
-    scale = float(100.0 / mesh.scale)
-    vertices = np.array(mesh.vertices, dtype=np.float64)
-    origin = vertices.min(axis=0)
-    scaled = ((vertices - origin) * scale).astype(np.float32)
-    scene = _embree_scene.EmbreeScene()
-    _EmbreeTriangles(scene, scaled.astype(object), _face_tuples(np.asarray(mesh.faces)))
+    if _DEVICE is None:
+        _DEVICE = _embree_device()
+    scale = float(100.0 / _trimesh_scale(verts, faces))
+    origin = verts.min(axis=0)
+    scaled = ((verts - origin) * scale).astype(np.float32)
+    scene = _embree_scene.EmbreeScene(_DEVICE)
+    _EmbreeTriangles(scene, scaled.astype(object), _face_tuples(faces))
     directions = trimesh.util.unitize(np.array(directions, dtype=np.float64))
     origins = (np.array(origins, dtype=np.float64) - origin) * scale
     query = scene.run(origins.astype(np.float32), directions.astype(np.float32))
@@ -487,11 +521,13 @@ def scan_mesh(
     in_x = (x >= px.min(1, keepdims=True)) & (x <= px.max(1, keepdims=True))
     in_y = (y >= py.min(1, keepdims=True)) & (y <= py.max(1, keepdims=True))
     cast = in_y[:, :, None] & in_x[:, None, :]
-    # ...and of those, only the ones near a triangle (most rays in the box miss the body).
-    # Leaving out rays that cannot hit changes nothing: each ray is cast on its own.
-    cover = _coverage(verts, faces, origins, forward, right, up, offset, config)
-    if cover is not None:
-        cast &= cover
+    # ...and of those, only the ones near a triangle (most rays in the box miss the body),
+    # where there are enough of them to pay for finding out. Leaving out rays that cannot
+    # hit changes nothing: each ray is cast on its own.
+    if np.count_nonzero(cast) > _MIN_RAYS_TO_CULL:
+        cover = _coverage(verts, faces, origins, forward, right, up, offset, config)
+        if cover is not None:
+            cast &= cover
     cam_id, i_id, j_id = np.nonzero(cast)
     rays = (
         forward[cam_id]
@@ -501,10 +537,9 @@ def scan_mesh(
     ray_len = np.linalg.norm(rays, axis=-1)  # = 1 / cos(angle between ray and optical axis)
     rays /= ray_len[:, None]
 
-    mesh = trimesh.Trimesh(verts, faces, process=False)
-    tri, hit = _first_hits(mesh, origins[cam_id], rays)
+    tri, hit = _first_hits(verts, faces, origins[cam_id], rays)
     cam_id, i_id, j_id, rays, ray_len = cam_id[hit], i_id[hit], j_id[hit], rays[hit], ray_len[hit]
-    normal = mesh.face_normals[tri]
+    normal = _face_normals(verts, faces)[tri]
     cos_ray = np.einsum("nk,nk->n", normal, rays)
     # A ray along its triangle's plane (or a degenerate triangle) grazes at 90 degrees: it
     # would be dropped below anyway, and has no well-defined depth.
@@ -591,17 +626,20 @@ def sample_scan_surface(
             "scan has no faces to sample; scan a mesh that the cameras see (check center "
             "and the mesh size against ScannerConfig.distance)."
         )
-    p = scan.points.astype(np.float64)[scan.faces]  # (Fs, 3 corners, 3)
-    nrm = scan.normals.astype(np.float64)[scan.faces]
-    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=-1)
+    pts = scan.points.astype(np.float64)
+    p0, p1, p2 = (pts.take(scan.faces[:, k], axis=0) for k in range(3))  # corners (Fs, 3)
+    area = 0.5 * np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=-1)
     face = rng.choice(len(area), size=n, p=area / area.sum())
+    corners = scan.faces[face]  # (n, 3): only the sampled faces' corners are needed below
+    p = pts[corners]  # (n, 3 corners, 3)
+    nrm = scan.normals.astype(np.float64)[corners]
     # Uniform barycentrics: fold the unit square's upper triangle back onto the lower one.
     u, v = rng.random(n), rng.random(n)
     flip = u + v > 1.0
     u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
     w = np.stack((1.0 - u - v, u, v), axis=-1)[:, :, None]  # (n, 3, 1)
-    points = (w * p[face]).sum(axis=1)
-    normals = (w * nrm[face]).sum(axis=1)
+    points = (w * p).sum(axis=1)
+    normals = (w * nrm).sum(axis=1)
     normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
     return points.astype(np.float32), normals.astype(np.float32)
 

@@ -9,9 +9,10 @@ root: its rotation is the global orientation of the body.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-from minimal_autoavatar.geometry import check_shape, quat_mul, quat_rotate
+from minimal_autoavatar.geometry import check_shape, quat_mul
 
 JOINT_NAMES: tuple[str, ...] = (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee",
@@ -45,8 +46,20 @@ def forward_kinematics(
     pos = [rest_joints[0] + root_trans]
     for j in range(1, NUM_JOINTS):
         p = PARENTS[j]
-        pos.append(pos[p] + quat_rotate(glob[..., p, :], rest_joints[j] - rest_joints[p]))
+        pos.append(pos[p] + _rotate(glob[..., p, :], rest_joints[j] - rest_joints[p]))
     return glob, torch.stack(pos, dim=-2)
+
+
+def _rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """`minimal_autoavatar.geometry.quat_rotate`: the same operations in the same order, so
+    the same bits, but broadcasting with numpy's shape rule instead of
+    ``torch.broadcast_shapes``, whose first call imports sympy (half a second per process)."""
+    shape = np.broadcast_shapes(tuple(q.shape[:-1]), tuple(v.shape[:-1]))
+    q, v = q.expand(*shape, 4), v.expand(*shape, 3)
+    w, u = q[..., :1], q[..., 1:]
+    # v' = v + 2 w (u x v) + 2 u x (u x v), the expanded form of q v q^-1.
+    uv = torch.cross(u, v, dim=-1)
+    return v + 2.0 * (w * uv + torch.cross(u, uv, dim=-1))
 
 
 def global_rotations(local_quats: torch.Tensor) -> torch.Tensor:

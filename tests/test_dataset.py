@@ -3,7 +3,9 @@ regenerated scans, and the command line."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
 import shutil
 
 import numpy as np
@@ -197,3 +199,117 @@ def test_manifest_hash_names_the_data_not_the_code(built, tmp_path):
     manifest["files"][first]["sha256"] = "f" * 64  # other bytes
     path.write_text(json.dumps(manifest))
     assert D.manifest_hash("tiny", copy) != h
+
+
+# ------------------------------------------- the generator's speed-ups change no byte
+# The sha256 of the tiny preset's files as the generator wrote them before it was made
+# faster. A trained model is tied to its dataset's bytes (`manifest_hash`): a change of
+# data_synth that moves one bit of the data must fail here, not in a retrained model.
+TINY_SHA256 = {
+    "A/chicken_wings.npz": "4464ea3a7b224fb14de3eb47d1b204b2303386ee994eb6a630c7493800f57964",
+    "A/jumping_jacks.npz": "abaf6a0988d4ca6816f8f990f964a6f6e81bbb89c753012abc080f45503a690f",
+    "A/one_leg_jump.npz": "da64781bbb3c141f1221bdf9f5fd6e929138705faacbbbf9e0c9a5ae659a65a5",
+    "A/running_on_spot.npz": "523ae2aec5759f190a3a25f0c922bce31ec83af1ca0222cf4e6d375da5467614",
+    "B/chicken_wings.npz": "2f7d3febb6aabcd7288921a3e4b20635a6cb60262fcc9744e89aa558e0e80fca",
+    "B/jumping_jacks.npz": "4b3ddf439f6f5ab622b249192a860e916e697b069ba05024010f8d143e538d09",
+    "B/one_leg_jump.npz": "a77f740a6ea63629b9e55c05e6cf841f4ae74ea8d115ce45482026235b1bb741",
+    "B/running_on_spot.npz": "63a3ea77293244f9ea734c1a3c13e9ad69429c89380c357641b93827a8fffd62",
+}
+
+
+def test_tiny_files_keep_their_bytes(built):
+    manifest = json.loads((built / "tiny" / "manifest.json").read_text())
+    assert {rel: f["sha256"] for rel, f in manifest["files"].items()} == TINY_SHA256
+
+
+def test_worker_processes_write_the_same_bytes(tmp_path, monkeypatch):
+    small = dataclasses.replace(
+        D.get_config("tiny"), motions=("chicken_wings", "one_leg_jump"), n_frames=20
+    )
+    monkeypatch.setitem(D.PRESETS, "tiny", small)
+    one = D.build("tiny", tmp_path / "one", quiet=True, workers=1)
+    two = D.build("tiny", tmp_path / "two", quiet=True, workers=2)  # shares the templates
+    files = [json.loads((f / "manifest.json").read_text())["files"] for f in (one, two)]
+    assert files[0] == files[1] and len(files[0]) == 4
+
+
+def test_workers_start_with_one_blas_thread(monkeypatch):
+    # Read by BLAS when it loads, in a spawned worker before any initializer: they have to
+    # be in the environment the worker starts with.
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    with D._single_threaded_children():
+        assert all(os.environ[k] == "1" for k in D._THREAD_VARS)
+    assert os.environ["OMP_NUM_THREADS"] == "7" and "OPENBLAS_NUM_THREADS" not in os.environ
+
+
+def test_a_sequence_can_be_given_its_template():
+    from data_synth.body import build_template
+
+    config = dataclasses.replace(D.get_config("tiny"), n_frames=20)
+    given = D.generate_sequence(config, "A", "jumping_jacks", template=build_template("A", "tiny"))
+    built_here = D.generate_sequence(config, "A", "jumping_jacks")
+    assert given.keys() == built_here.keys()
+    assert all(np.array_equal(given[k], built_here[k]) for k in given)
+    with pytest.raises(ValueError, match="template is 'B'"):
+        D.generate_sequence(config, "A", "jumping_jacks", template=build_template("B", "tiny"))
+
+
+def _skyline_pack_reference(sizes):
+    """`body._skyline_pack` as it was first written (pure Python)."""
+    sky = [(0.0, 1.0, 0.0)]
+    pos, turned = np.zeros_like(sizes), np.zeros(len(sizes), dtype=bool)
+    for r, (w0, h0) in enumerate(sizes):
+        best = None
+        for turn, (w, h) in ((False, (w0, h0)), (True, (h0, w0))):
+            for x, _, _ in sky:
+                if x + w > 1.0 + 1e-12:
+                    break
+                y = max(sy for sx, sw, sy in sky if sx < x + w - 1e-12 and sx + sw > x + 1e-12)
+                if best is None or (y + h, x) < (best[0], best[1]):
+                    best = (y + h, x, y, w, turn)
+        if best is None:
+            return pos, turned, np.inf
+        top, x, y, w, turn = best
+        pos[r], turned[r] = (x, y), turn
+        new = []
+        for sx, sw, sy in sky:
+            if sx < x:
+                new.append((sx, min(sw, x - sx), sy))
+            if sx + sw > x + w:
+                start = max(sx, x + w)
+                new.append((start, sx + sw - start, sy))
+        new.append((x, w, top))
+        sky = sorted(new)
+    return pos, turned, max(sy for _, _, sy in sky)
+
+
+def test_uv_packing_is_the_reference_one():
+    from data_synth.body import _skyline_pack
+
+    rng = np.random.default_rng(8)
+    for trial in range(40):
+        n = int(rng.integers(1, 60))
+        sizes = rng.uniform(0.01, 0.3, (n, 2)) ** rng.uniform(0.5, 2.0)
+        if trial % 4 == 0:  # equal sizes: ties everywhere
+            sizes = np.full((n, 2), sizes[0, 0])
+        want = _skyline_pack_reference(sizes)
+        got = _skyline_pack(sizes)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        assert got[2] == want[2]
+        # stopping early changes only heights above the limit, to inf
+        limited = _skyline_pack(sizes, max_height=0.5)[2]
+        assert limited == (want[2] if want[2] <= 0.5 else np.inf)
+
+
+def test_forward_kinematics_rotates_exactly_as_quat_rotate():
+    from data_synth.skeleton import _rotate
+    from minimal_autoavatar.geometry import quat_normalize, quat_rotate
+
+    gen = torch.Generator().manual_seed(0)
+    for dtype in (torch.float32, torch.float64):
+        q = quat_normalize(torch.randn(30, 7, 4, dtype=dtype, generator=gen))
+        for v in (torch.randn(3, dtype=dtype, generator=gen), torch.randn(7, 3, dtype=dtype)):
+            assert torch.equal(_rotate(q, v), quat_rotate(q, v))  # broadcast either way
+            one = v.reshape(-1, 3)[0]
+            assert torch.equal(_rotate(q[:, 2], one), quat_rotate(q[:, 2], one))

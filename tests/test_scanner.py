@@ -238,3 +238,163 @@ def test_argument_validation(sphere, scan):
         ScannerConfig(image_size=(64,))
     with pytest.raises(ValueError, match="n must be an integer"):
         sample_scan_surface(scan, 0, rng)
+
+
+# ------------------------------------------------ the fast paths change no bit of a scan
+# The dataset's bytes (and the shipped model tied to them) depend on every bit of a scan:
+# these check the faster code against what it replaced.
+
+
+def _posed_body():
+    """A posed template (tiny), the mesh the dataset scans: concave, with gaps and limbs."""
+    import torch
+
+    from data_synth.body import build_template, pose_template
+    from data_synth.motions import make_motion
+
+    template = build_template("A", "tiny")
+    motion = make_motion("jumping_jacks", 40, seed=3)
+    with torch.no_grad():
+        verts, _ = pose_template(template, motion.local_quats[-1:], motion.root_trans[-1:])
+    return verts[0].double().numpy(), template.faces.numpy()
+
+
+@pytest.fixture(scope="module")
+def meshes(sphere):
+    torus = trimesh.creation.torus(major_radius=0.4, minor_radius=0.12)
+    return {"sphere": sphere, "torus": (torus.vertices, torus.faces), "body": _posed_body()}
+
+
+def _same_scan(a: Scan, b: Scan) -> bool:
+    return all(
+        x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
+        for x, y in (
+            (a.points, b.points),
+            (a.normals, b.normals),
+            (a.faces, b.faces),
+            (a.camera, b.camera),
+            (a.camera_centers, b.camera_centers),
+            (a.camera_forward, b.camera_forward),
+        )
+    )
+
+
+@pytest.mark.parametrize("name", ["sphere", "torus", "body"])
+def test_first_hits_are_what_trimesh_returns(meshes, name):
+    from data_synth.scanner import _first_hits
+
+    verts, faces = meshes[name]
+    mesh = trimesh.Trimesh(np.asarray(verts, float), faces, process=False)
+    rng = np.random.default_rng(5)
+    origins = rng.normal(size=(20000, 3)) * 2.0
+    target = mesh.bounds.mean(axis=0) + rng.normal(size=(20000, 3)) * 0.3
+    directions = target - origins
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    want_tri, want_ray = mesh.ray.intersects_id(origins, directions, multiple_hits=False)
+    tri, ray = _first_hits(mesh.vertices.view(np.ndarray), mesh.faces, origins, directions)
+    assert len(ray) > 1000
+    assert np.array_equal(tri, want_tri) and np.array_equal(ray, want_ray)
+
+
+def test_mesh_scale_and_face_normals_are_trimeshs(meshes):
+    from data_synth.scanner import _face_normals, _trimesh_scale
+
+    verts, faces = meshes["body"]
+    verts = np.vstack((verts, [[5.0, 5.0, 5.0]]))  # an unused vertex stays out of the box
+    faces = np.vstack((faces, [[0, 0, 1]]))  # a degenerate face gets a zero normal
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    assert _trimesh_scale(verts, faces) == mesh.scale
+    normals = _face_normals(verts, faces)
+    assert np.array_equal(normals, mesh.face_normals) and not normals[-1].any()
+
+
+@pytest.mark.parametrize("name", ["sphere", "torus", "body"])
+def test_casting_only_rays_near_the_mesh_changes_nothing(meshes, name, monkeypatch):
+    import data_synth.scanner as S
+
+    verts, faces = meshes[name]
+    config = ScannerConfig(image_size=(96, 72))
+    culled = [scan_mesh(verts, faces, config, np.random.default_rng(seed)) for seed in (0, 1)]
+    monkeypatch.setattr(S, "_coverage", lambda *args: None)  # cast every ray of the box
+    for seed, scan in enumerate(culled):
+        assert _same_scan(scan, scan_mesh(verts, faces, config, np.random.default_rng(seed)))
+
+
+def test_coverage_holds_every_pixel_that_hits(meshes):
+    from data_synth.scanner import _coverage, camera_directions
+
+    verts, faces = meshes["body"]
+    config = ScannerConfig(image_size=(64, 48))
+    height, width = config.image_size
+    focal = (height / 2) / math.tan(config.fov_y / 2)
+    dirs, right = camera_directions(config)
+    forward, up = -dirs, np.cross(right, -dirs)
+    centre = 0.5 * (verts.min(axis=0) + verts.max(axis=0))
+    origins = centre + 2.5 * dirs
+    offset = np.random.default_rng(0).uniform(-0.5, 0.5, (len(dirs), 2))
+    cover = _coverage(verts, faces, origins, forward, right, up, offset, config)
+    cam, i, j = (g.ravel() for g in np.meshgrid(*map(np.arange, cover.shape), indexing="ij"))
+    x = (j + 0.5 - width / 2 + offset[cam, 1]) / focal
+    y = -(i + 0.5 - height / 2 + offset[cam, 0]) / focal
+    rays = forward[cam] + x[:, None] * right[cam] + y[:, None] * up[cam]
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    _, hit = mesh.ray.intersects_id(origins[cam], rays, multiple_hits=False)
+    assert len(hit) > 500 and cover.ravel()[hit].all()
+    assert cover.mean() < 0.5  # and it leaves out most of the image
+    behind = origins.copy()
+    behind[0] = centre  # a camera inside the mesh: no bound, every ray is cast
+    assert _coverage(verts, faces, behind, forward, right, up, offset, config) is None
+
+
+def _triangulate_reference(index, depth, config):
+    """`_triangulate` as it was first written (boolean masks of corner views)."""
+    a, b = index[:, :-1, :-1], index[:, :-1, 1:]
+    c, d = index[:, 1:, :-1], index[:, 1:, 1:]
+    za, zb, zc, zd = depth[:, :-1, :-1], depth[:, :-1, 1:], depth[:, 1:, :-1], depth[:, 1:, 1:]
+    va, vb, vc, vd = a >= 0, b >= 0, c >= 0, d >= 0
+    candidates = (
+        ((a, c, b), (za, zc, zb), va & vb & vc),
+        ((c, d, b), (zc, zd, zb), vb & vc & vd),
+        ((a, c, d), (za, zc, zd), va & vc & vd & ~vb),
+        ((a, d, b), (za, zd, zb), va & vb & vd & ~vc),
+    )
+    tris = []
+    for corners, zs, present in candidates:
+        z0, z1, z2 = (zi[present] for zi in zs)
+        limit = pixel_footprint((z0 + z1 + z2) / 3, config) * config.max_jump_pixels
+        spread = np.maximum(np.maximum(z0, z1), z2) - np.minimum(np.minimum(z0, z1), z2)
+        tris.append(np.stack([ci[present][spread <= limit] for ci in corners], axis=-1))
+    return np.concatenate(tris).astype(np.int32)
+
+
+def test_triangulation_is_the_reference_one():
+    from data_synth.scanner import _triangulate
+
+    rng = np.random.default_rng(6)
+    config = ScannerConfig()
+    shape = (3, 40, 30)
+    valid = rng.random(shape) < 0.8
+    index = np.where(valid, np.cumsum(valid).reshape(shape) - 1, -1)
+    depth = np.where(valid, 2.5 + np.cumsum(rng.normal(0, 0.01, shape), axis=2), np.nan)
+    got = _triangulate(index, depth, config)
+    assert len(got) > 1000 and np.array_equal(got, _triangulate_reference(index, depth, config))
+
+
+def test_surface_samples_are_the_reference_ones(scan):
+    def reference(scan, n, rng):  # sample_scan_surface as it was first written
+        p = scan.points.astype(np.float64)[scan.faces]
+        nrm = scan.normals.astype(np.float64)[scan.faces]
+        area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=-1)
+        face = rng.choice(len(area), size=n, p=area / area.sum())
+        u, v = rng.random(n), rng.random(n)
+        flip = u + v > 1.0
+        u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
+        w = np.stack((1.0 - u - v, u, v), axis=-1)[:, :, None]
+        points = (w * p[face]).sum(axis=1)
+        normals = (w * nrm[face]).sum(axis=1)
+        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+        return points.astype(np.float32), normals.astype(np.float32)
+
+    got = sample_scan_surface(scan, 3000, np.random.default_rng(7))
+    want = reference(scan, 3000, np.random.default_rng(7))
+    assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
