@@ -69,15 +69,6 @@ def training(config_name: str, iterations: int, warmup: int) -> dict[int, list[f
     return times
 
 
-class Counted:
-    def __init__(self, fn):
-        self.fn, self.calls = fn, 0
-
-    def __call__(self, q):
-        self.calls += len(q)
-        return self.fn(q)
-
-
 def meshing_speed(resolution: int, repeats: int) -> dict:
     dataset = Dataset("tutorial")
     model, meta = load_tutorial_model(dataset)
@@ -93,7 +84,7 @@ def meshing_speed(resolution: int, repeats: int) -> dict:
     for name, fn in (("coarse-to-fine", meshing.extract_mesh), ("dense", meshing.dense_grid_mesh)):
         ts = []
         for _ in range(repeats):
-            counted = Counted(pred)
+            counted = meshing.CountedSDF(pred)
             t0 = time.perf_counter()
             verts, faces = fn(counted, bounds, resolution=resolution)
             ts.append(time.perf_counter() - t0)

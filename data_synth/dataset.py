@@ -136,9 +136,9 @@ def default_root() -> Path:
     return Path.home() / ".cache" / "minimal-autoavatar"
 
 
-# The modules of the method that the world's data depend on: the geometry and the ray
-# casting of the ground-truth heights.
-_SHARED_SOURCES = ("geometry.py", "observer.py")
+# The modules of the method that the world's data depend on: the geometry, the ground-truth
+# heights and the ray casting of both cameras and heights.
+_SHARED_SOURCES = ("geometry.py", "observer.py", "raycast.py")
 
 
 def generator_version() -> str:
@@ -330,9 +330,20 @@ def _single_threaded_children():
                 os.environ[k] = v
 
 
-def _single_threaded() -> None:
+def _single_threaded(counter=None) -> None:
+    """A worker's initializer: one thread for torch, and, where the system allows it, one
+    core for the whole process. Embree (the ray casting) builds each scene with a thread
+    pool as large as the process's set of cores; with every worker's pool spread over all
+    cores, each scene build costs about twice its single-threaded time in waiting (measured
+    on 2 cores). Worker k takes the k-th allowed core."""
     os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))
     torch.set_num_threads(1)
+    if counter is not None and hasattr(os, "sched_setaffinity"):
+        with counter.get_lock():
+            k = counter.value
+            counter.value += 1
+        cores = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cores[k % len(cores)]})
 
 
 def _write_sequence(
@@ -387,7 +398,9 @@ def build(
             ctx = multiprocessing.get_context("spawn")
             with (
                 _single_threaded_children(),
-                ProcessPoolExecutor(workers, ctx, initializer=_single_threaded) as pool,
+                ProcessPoolExecutor(
+                    workers, ctx, initializer=_single_threaded, initargs=(ctx.Value("i", 0),)
+                ) as pool,
             ):
                 # Each template is built once, by one worker, in parallel with the others,
                 # and handed to every job of its subject (otherwise every worker builds

@@ -23,18 +23,12 @@ Frame: metres, +y up, +z the body's front (as in ``skeleton.py``). Angles in rad
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 import trimesh
 
-try:  # trimesh's ray casting backend, when it is installed (see _first_hits)
-    from embreex import rtcore_scene as _embree_scene
-    from embreex.mesh_construction import TriangleMesh as _EmbreeTriangles
-    from embreex.rtcore import EmbreeDevice as _embree_device
-except ImportError:  # pragma: no cover - trimesh then casts rays in numpy
-    _embree_scene = _EmbreeTriangles = _embree_device = None
+from minimal_autoavatar import raycast
 
 __all__ = [
     "ScannerConfig",
@@ -376,80 +370,6 @@ def _coverage(verts, faces, origins, forward, right, up, offset, config) -> np.n
 # casting them all (e.g. the tiny preset's 64 x 48 images).
 _MIN_RAYS_TO_CULL = 20000
 
-# Template faces as embree wants them (see _first_hits), per face array: a frame's scan
-# reuses the faces of the previous frames.
-_FACE_TUPLES: OrderedDict[bytes, np.ndarray] = OrderedDict()
-
-
-def _face_tuples(faces: np.ndarray) -> np.ndarray:
-    key = faces.tobytes()
-    if key not in _FACE_TUPLES:
-        tuples = np.empty(len(faces), dtype=object)
-        tuples[:] = [tuple(f) for f in faces.astype(np.int32).tolist()]
-        _FACE_TUPLES[key] = tuples
-        if len(_FACE_TUPLES) > 8:
-            _FACE_TUPLES.popitem(last=False)
-    _FACE_TUPLES.move_to_end(key)
-    return _FACE_TUPLES[key]
-
-
-_DEVICE = None  # one embree device per process, for every scene (creating one costs time)
-
-
-def _trimesh_scale(verts: np.ndarray, faces: np.ndarray) -> float:
-    """``trimesh.Trimesh(verts, faces, process=False).scale``, without the Trimesh: the
-    diagonal of the bounding box of the vertices that faces use (1 if that is ~0)."""
-    referenced = np.zeros(len(verts), dtype=bool)
-    referenced[faces] = True
-    used = verts[referenced]
-    extents = np.ptp(np.array([used.min(axis=0), used.max(axis=0)]), axis=0)
-    scale = float((extents**2).sum() ** 0.5)
-    return 1.0 if scale < trimesh.tol.zero else scale
-
-
-def _face_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``trimesh.Trimesh(verts, faces, process=False).face_normals``, without the Trimesh:
-    unit normals of the faces, zero for a degenerate face."""
-    tris = verts[faces]
-    unit, valid = trimesh.triangles.normals(triangles=tris, crosses=trimesh.triangles.cross(tris))
-    if valid.all():
-        return unit
-    normals = np.zeros((len(tris), 3))
-    normals[valid] = unit
-    return normals
-
-
-def _first_hits(verts, faces, origins, directions) -> tuple[np.ndarray, np.ndarray]:
-    """(triangle, ray) of every ray that hits the mesh (verts (V, 3) float64, faces (F, 3)):
-    exactly what ``trimesh.Trimesh(verts, faces, process=False).ray.intersects_id(origins,
-    directions, multiple_hits=False)`` returns.
-
-    With embree this is trimesh's own embree path (``trimesh.ray.ray_pyembree``), step for
-    step: the same float32 scene (vertices moved to their minimum and scaled to a 100-unit
-    box), the same unit float32 rays, the same query. It is only faster: no Trimesh and its
-    caches, one embree device for all scenes, and a faster copy of the mesh into embree,
-    which embreex makes element by element through Python indexing, cheaper on Python
-    floats and a cached array of face tuples than on numpy arrays (the stored values are
-    the same float32 numbers and int32 indices). tests/test_scanner.py compares the two.
-    """
-    global _DEVICE
-    if _embree_scene is None or not trimesh.ray.has_embree:
-        mesh = trimesh.Trimesh(verts, faces, process=False)
-        tri, ray = mesh.ray.intersects_id(origins, directions, multiple_hits=False)
-        return np.asarray(tri), np.asarray(ray)
-    if _DEVICE is None:
-        _DEVICE = _embree_device()
-    scale = float(100.0 / _trimesh_scale(verts, faces))
-    origin = verts.min(axis=0)
-    scaled = ((verts - origin) * scale).astype(np.float32)
-    scene = _embree_scene.EmbreeScene(_DEVICE)
-    _EmbreeTriangles(scene, scaled.astype(object), _face_tuples(faces))
-    directions = trimesh.util.unitize(np.array(directions, dtype=np.float64))
-    origins = (np.array(origins, dtype=np.float64) - origin) * scale
-    query = scene.run(origins.astype(np.float32), directions.astype(np.float32))
-    ray = np.flatnonzero(query != -1)
-    return query[ray].astype(np.int64), ray
-
 
 def _as_mesh_arrays(verts, faces) -> tuple[np.ndarray, np.ndarray]:
     verts = np.asarray(verts)
@@ -537,9 +457,9 @@ def scan_mesh(
     ray_len = np.linalg.norm(rays, axis=-1)  # = 1 / cos(angle between ray and optical axis)
     rays /= ray_len[:, None]
 
-    tri, hit = _first_hits(verts, faces, origins[cam_id], rays)
+    tri, hit = raycast.first_hits(verts, faces, origins[cam_id], rays)
     cam_id, i_id, j_id, rays, ray_len = cam_id[hit], i_id[hit], j_id[hit], rays[hit], ray_len[hit]
-    normal = _face_normals(verts, faces)[tri]
+    normal = raycast.face_normals(verts, faces)[tri]
     cos_ray = np.einsum("nk,nk->n", normal, rays)
     # A ray along its triangle's plane (or a degenerate triangle) grazes at 90 degrees: it
     # would be dropped below anyway, and has no well-defined depth.

@@ -32,6 +32,29 @@ def _print_metrics(metadata: dict) -> None:
             )
 
 
+def _rollout_and_write(
+    model, ds, subject: str, motion: str, start: int, n: int, resolution: int, out: Path
+) -> list[Path]:
+    """Roll the model out for n frames from ``start`` (fed the dataset's heights of the T frames
+    before it) and write its meshes beside the true surface (`rollout.write_rollout`)."""
+    from .rollout import rollout, write_rollout
+
+    seq = ds.sequence(subject, motion)
+    T = model.history
+    result = rollout(
+        model,
+        seq.fit_quats,
+        seq.fit_trans,
+        start,
+        n,
+        history=seq.gt_heights[start - T : start],
+        mesh_resolution=resolution,
+        progress=True,
+    )
+    truth = ds.true_surface(subject, motion)[start : start + n].numpy()
+    return write_rollout(result, out, truth, ds.template(subject).faces.numpy())
+
+
 def rollout_command(
     checkpoint: Path | None,
     motion: str,
@@ -44,7 +67,6 @@ def rollout_command(
     from data_synth.dataset import Dataset
 
     from .pretrained import SHIPPED
-    from .rollout import rollout, write_rollout
     from .train import TrainConfig, load_checkpoint, load_model
 
     checkpoint = checkpoint or SHIPPED
@@ -52,23 +74,10 @@ def rollout_command(
     ds = Dataset(config.dataset)
     model, _ = load_model(checkpoint, ds, device)
     subject = config.subject
-    seq = ds.sequence(subject, motion)
-    T = model.history
-    start = max(start, T)
-    frames = min(frames, seq.n_frames - start)
+    start = max(start, model.history)
+    frames = min(frames, ds.sequence(subject, motion).n_frames - start)
     print(f"rollout of {subject}/{motion}, frames {start}..{start + frames - 1}, from {checkpoint}")
-    result = rollout(
-        model,
-        seq.fit_quats,
-        seq.fit_trans,
-        start,
-        frames,
-        history=seq.gt_heights[start - T : start],
-        mesh_resolution=resolution,
-        progress=True,
-    )
-    truth = ds.true_surface(subject, motion)[start : start + frames].numpy()
-    paths = write_rollout(result, out, truth, ds.template(subject).faces.numpy())
+    paths = _rollout_and_write(model, ds, subject, motion, start, frames, resolution, out)
     print(f"wrote {len(paths) - 1} PLY files and {paths[-1]}")
     return 0
 
@@ -79,7 +88,6 @@ def demo(out: Path) -> int:
 
     from .metrics import evaluate_rollouts
     from .pretrained import check_shipped, load_tutorial_model
-    from .rollout import rollout, write_rollout
     from .train import get_config, load_model, train
 
     t0 = time.perf_counter()
@@ -113,20 +121,8 @@ def demo(out: Path) -> int:
     n = 8 if fast_mode() else 40
     start = 10 if fast_mode() else 20
     print(f"[3/4] rollout of {n} frames on the unseen motion {subject}/{motion}")
-    seq = ds.sequence(subject, motion)
-    T = model.history
-    result = rollout(
-        model,
-        seq.fit_quats,
-        seq.fit_trans,
-        start,
-        n,
-        history=seq.gt_heights[start - T : start],
-        mesh_resolution=64 if fast_mode() else 128,
-        progress=True,
-    )
-    truth = ds.true_surface(subject, motion)[start : start + n].numpy()
-    paths = write_rollout(result, out / "rollout", truth, ds.template(subject).faces.numpy())
+    resolution = 64 if fast_mode() else 128
+    paths = _rollout_and_write(model, ds, subject, motion, start, n, resolution, out / "rollout")
     print(f"      wrote {len(paths) - 1} PLY meshes and {paths[-1]}")
 
     print("[4/4] metrics")

@@ -258,7 +258,10 @@ def weighted_pooling(
             f"logits must have shape (..., N, k) = {tuple(features.shape[:-1])}, one per "
             f"neighbour of features {tuple(features.shape)}, got {tuple(logits.shape)}."
         )
-    w = _pooling_weights(logits, fade)
+    return _pool(features, _pooling_weights(logits, fade))
+
+
+def _pool(features: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return (w[..., None] * features).sum(-2)
 
 
@@ -478,10 +481,11 @@ class SDFDecoder(nn.Module):
         x = torch.cat((z.expand(*batch, -1), pe.expand(*batch, -1)), -1)
         e = self.point_mlp(x)  # (..., N, k, H)
         logits = self.weight_logit(e)[..., 0]  # (..., N, k)
-        sdf = self.head(weighted_pooling(e, logits, w_fade))[..., 0]  # (..., N)
+        w = _pooling_weights(logits, w_fade)  # (..., N, k): the weighted pooling of Sec. 3.3
+        sdf = self.head(_pool(e, w))[..., 0]  # (..., N)
         if cfg.template_prior:
             sdf = sdf + template_plane_distance(d, c, fade)
-        return DecoderDetails(sdf, idx, _pooling_weights(logits, w_fade), d, c)
+        return DecoderDetails(sdf, idx, w, d, c)
 
     def forward(
         self,

@@ -29,9 +29,21 @@ import torch
 import torch.nn.functional as F
 from skimage.measure import marching_cubes
 
-__all__ = ["Grid", "make_grid", "extract_mesh", "dense_grid_mesh"]
+__all__ = ["Grid", "make_grid", "extract_mesh", "dense_grid_mesh", "CountedSDF"]
 
 SdfFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+class CountedSDF:
+    """An SDF of (N, 3) points that counts the points it is asked for: ``calls``, the number
+    of evaluations, by which `extract_mesh` and `dense_grid_mesh` are compared."""
+
+    def __init__(self, fn: SdfFn):
+        self.fn, self.calls = fn, 0
+
+    def __call__(self, q: torch.Tensor) -> torch.Tensor:
+        self.calls += len(q)
+        return self.fn(q)
 
 
 class Grid:

@@ -49,8 +49,8 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-import trimesh
 
+from minimal_autoavatar import raycast
 from minimal_autoavatar.geometry import check_shape
 
 __all__ = [
@@ -302,8 +302,9 @@ def signed_heights_from_mesh(
     window: metres, how far beyond the first exit the exits of overlapping sheets are
         averaged; 0 keeps the first exit alone.
 
-    One ray per observer point starts at v + h_min n and runs along +n (trimesh, with the
-    embree backend when embreex is installed), and every triangle it crosses is recorded.
+    One ray per observer point starts at v + h_min n and runs along +n (`raycast.all_hits`:
+    trimesh's ray casting, with embree when embreex is installed), and every triangle it
+    crosses up to h_max - h_min + window along it is recorded.
     Which crossing counts is the rule of `signed_heights`: the ray's first hit must lie within
     h_max - h_min and leave the scan there (n . face normal > 0); otherwise, or with no hit,
     the height is h_min. A ray that passes through a hole of the scan finds no crossing and
@@ -352,14 +353,16 @@ def signed_heights_from_mesh(
     batch = v.shape[:-1]
     v, n = v.reshape(-1, 3), n.reshape(-1, 3)
     origins = v + h_min * n
-    mesh = trimesh.Trimesh(mv, mf, process=False)
-    tri, ray = mesh.ray.intersects_id(origins, n, multiple_hits=True)
-    fn = mesh.face_normals[tri]
+    # Only crossings up to this far along a ray can count (see _mean_exit_of_sheets).
+    reach = (h_max - h_min) + window
+    face_normals = raycast.face_normals(mv, mf)
+    tri, ray = raycast.all_hits(mv, mf, origins, n, max_distance=reach, normals=face_normals)
+    fn = face_normals[tri]
     leaves = np.einsum("ij,ij->i", n[ray], fn)
     sharp = leaves != 0  # a ray in its triangle's plane crosses nothing
     tri, ray, fn, leaves = tri[sharp], ray[sharp], fn[sharp], leaves[sharp]
     # Distance along the ray to the hit triangle's plane, in float64.
-    t = np.einsum("ij,ij->i", mesh.triangles[tri, 0] - origins[ray], fn) / leaves
+    t = np.einsum("ij,ij->i", mv[mf[tri, 0]] - origins[ray], fn) / leaves
     heights = _mean_exit_of_sheets(len(v), ray, t, leaves, h_min, h_max, window)
     out = torch.from_numpy(heights.reshape(batch))
     if isinstance(verts, torch.Tensor):

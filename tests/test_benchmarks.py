@@ -1,5 +1,6 @@
 """benchmarks/observer_vs_grid.py: right on a shape whose heights are known, and runs end to
-end at a tiny size (the notebook 01 cost table and the full benchmark use the same code)."""
+end at a tiny size (the notebook 01 cost table and the full benchmark use the same code);
+benchmarks/raycast.py runs end to end on the tiny dataset."""
 
 from __future__ import annotations
 
@@ -138,3 +139,18 @@ def test_scan_heights_match_sdf_heights_on_a_synthetic_frame(tiny_frame):
     diff = (h_scan - h_sdf)[seen]
     assert diff.abs().median() < 1.0e-3
     assert diff.median() > -0.8e-3
+
+
+def test_raycast_benchmark_runs_and_checks_its_answers(monkeypatch, capsys):
+    """benchmarks/raycast.py on two frames of the tiny dataset: its answers agree with
+    trimesh's (the script asserts it) and it prints both timings."""
+    spec = importlib.util.spec_from_file_location(
+        "raycast_bench", ROOT / "benchmarks" / "raycast.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    argv = ["raycast.py", "--preset", "tiny", "--frames", "2", "--repeats", "1"]
+    monkeypatch.setattr(sys, "argv", argv)
+    script.main()
+    out = capsys.readouterr().out
+    assert "camera rays, first hits" in out and "height rays, all crossings" in out

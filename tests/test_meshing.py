@@ -11,7 +11,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-from minimal_autoavatar.meshing import dense_grid_mesh, extract_mesh, make_grid
+from minimal_autoavatar.meshing import CountedSDF, dense_grid_mesh, extract_mesh, make_grid
 
 CENTRE = torch.tensor([0.1, -0.05, 0.2])
 
@@ -24,17 +24,6 @@ def torus(q, major=0.5, minor=0.12):
     p = q - CENTRE
     ring = torch.sqrt(p[:, 0] ** 2 + p[:, 2] ** 2) - major
     return torch.sqrt(ring**2 + p[:, 1] ** 2) - minor
-
-
-class Counter:
-    """Wraps an SDF and counts the points it is asked for."""
-
-    def __init__(self, fn):
-        self.fn, self.n = fn, 0
-
-    def __call__(self, q):
-        self.n += len(q)
-        return self.fn(q)
 
 
 SPHERE_BOUNDS = (CENTRE.numpy() - 0.55, CENTRE.numpy() + 0.55)
@@ -66,12 +55,13 @@ def test_mesh_is_on_the_surface_closed_and_outward(fn, bounds, volume, euler):
 
 def test_coarse_to_fine_matches_dense_with_far_fewer_evaluations():
     for fn, bounds in ((sphere, SPHERE_BOUNDS), (torus, TORUS_BOUNDS)):
-        fine, dense = Counter(fn), Counter(fn)
+        fine, dense = CountedSDF(fn), CountedSDF(fn)
         v, f = extract_mesh(fine, bounds, resolution=128, coarse=16)
         vd, fd = dense_grid_mesh(dense, bounds, resolution=128, coarse=16)
         shape = make_grid(bounds, 128, 8).shape
-        assert dense.n == shape[0] * shape[1] * shape[2]
-        assert dense.n > 5 * fine.n, (dense.n, fine.n)  # 11x for the sphere, 5.5x the torus
+        assert dense.calls == shape[0] * shape[1] * shape[2]
+        # 11x fewer evaluations for the sphere, 5.5x for the torus
+        assert dense.calls > 5 * fine.calls, (dense.calls, fine.calls)
         # Same grid, every cell crossed by the surface evaluated: the same mesh.
         hausdorff = max(cKDTree(vd).query(v)[0].max(), cKDTree(v).query(vd)[0].max())
         assert hausdorff < 1e-5 and len(f) == len(fd)

@@ -280,35 +280,6 @@ def _same_scan(a: Scan, b: Scan) -> bool:
 
 
 @pytest.mark.parametrize("name", ["sphere", "torus", "body"])
-def test_first_hits_are_what_trimesh_returns(meshes, name):
-    from data_synth.scanner import _first_hits
-
-    verts, faces = meshes[name]
-    mesh = trimesh.Trimesh(np.asarray(verts, float), faces, process=False)
-    rng = np.random.default_rng(5)
-    origins = rng.normal(size=(20000, 3)) * 2.0
-    target = mesh.bounds.mean(axis=0) + rng.normal(size=(20000, 3)) * 0.3
-    directions = target - origins
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    want_tri, want_ray = mesh.ray.intersects_id(origins, directions, multiple_hits=False)
-    tri, ray = _first_hits(mesh.vertices.view(np.ndarray), mesh.faces, origins, directions)
-    assert len(ray) > 1000
-    assert np.array_equal(tri, want_tri) and np.array_equal(ray, want_ray)
-
-
-def test_mesh_scale_and_face_normals_are_trimeshs(meshes):
-    from data_synth.scanner import _face_normals, _trimesh_scale
-
-    verts, faces = meshes["body"]
-    verts = np.vstack((verts, [[5.0, 5.0, 5.0]]))  # an unused vertex stays out of the box
-    faces = np.vstack((faces, [[0, 0, 1]]))  # a degenerate face gets a zero normal
-    mesh = trimesh.Trimesh(verts, faces, process=False)
-    assert _trimesh_scale(verts, faces) == mesh.scale
-    normals = _face_normals(verts, faces)
-    assert np.array_equal(normals, mesh.face_normals) and not normals[-1].any()
-
-
-@pytest.mark.parametrize("name", ["sphere", "torus", "body"])
 def test_casting_only_rays_near_the_mesh_changes_nothing(meshes, name, monkeypatch):
     import data_synth.scanner as S
 
