@@ -330,6 +330,14 @@ def _single_threaded_children():
                 os.environ[k] = v
 
 
+def _usable_cores() -> int:
+    """The cores this process may run on (a container or ``taskset`` may allow fewer than
+    the machine has)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def _single_threaded(counter=None) -> None:
     """A worker's initializer: one thread for torch, and, where the system allows it, one
     core for the whole process. Embree (the ray casting) builds each scene with a thread
@@ -367,7 +375,7 @@ def build(
     """Generate a preset's dataset under ``root``; returns the preset's folder.
 
     Deterministic: the same preset and code write byte-identical files, whatever the
-    number of ``workers`` (processes; default: one per core, one for small presets).
+    number of ``workers`` (processes; default: one per usable core, one for small presets).
     """
     config = get_config(preset)
     folder = Path(root or default_root()) / preset
@@ -383,7 +391,7 @@ def build(
     # Sequences are independent: one process per core, each single-threaded (BLAS and
     # torch threads would only compete for the same cores). Small builds stay in-process.
     if workers is None:
-        workers = 1 if total < 1000 else os.cpu_count() or 1
+        workers = 1 if total < 1000 else _usable_cores()
     workers = max(1, min(workers, len(jobs)))
     threads = torch.get_num_threads()
     with tqdm(total=total, desc=f"building {preset}", unit="frame", disable=quiet) as bar:

@@ -313,3 +313,11 @@ def test_forward_kinematics_rotates_exactly_as_quat_rotate():
             assert torch.equal(_rotate(q, v), quat_rotate(q, v))  # broadcast either way
             one = v.reshape(-1, 3)[0]
             assert torch.equal(_rotate(q[:, 2], one), quat_rotate(q[:, 2], one))
+
+
+def test_build_uses_the_cores_it_may_run_on(monkeypatch):
+    if not hasattr(os, "sched_getaffinity"):
+        pytest.skip("no CPU affinity on this system")
+    assert 1 <= D._usable_cores() == len(os.sched_getaffinity(0)) <= (os.cpu_count() or 1)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {3})  # e.g. `taskset -c 3`
+    assert D._usable_cores() == 1

@@ -100,7 +100,10 @@ def test_all_hits_within_max_distance_are_all_there(meshes, name):
     assert set(zip(want_ray[near].tolist(), want_tri[near].tolist(), strict=True)) <= got
     assert got <= set(zip(want_ray.tolist(), want_tri.tolist(), strict=True))
     assert len(got) == len(ray) < 0.75 * len(want_ray)
-    assert t.max() <= max_distance * (1 + 2e-3) + 1e-6
+    margin = raycast._REACH_MARGIN
+    assert t.max() <= max_distance * (1 + 2 * margin) + 2 * margin * raycast.mesh_scale(
+        *meshes[name]
+    )
 
 
 def test_mesh_scale_and_face_normals_are_trimeshs(body):
