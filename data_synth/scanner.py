@@ -60,7 +60,9 @@ class ScannerConfig:
     top_camera: bool = False
     distance: float = 2.5
     fov_y: float = math.radians(45.0)  # vertical field of view; pixels are square
-    image_size: tuple[int, int] = (128, 96)  # (height, width) in pixels
+    # (height, width) in pixels. 96 x 72 (the tutorial's): a pixel is about 2 cm on the body,
+    # some 5000 scan points a frame; the cost of a frame grows with the pixels.
+    image_size: tuple[int, int] = (96, 72)
     fit_margin: float = 0.05  # fraction of the half image kept free around the bounding box
     # Fresh sampling: uniform sub-pixel offset of each camera's whole pixel grid (pixels, max)
     # and Gaussian jitter of each camera position (metres, std per axis), drawn every frame.

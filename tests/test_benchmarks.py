@@ -154,3 +154,25 @@ def test_raycast_benchmark_runs_and_checks_its_answers(monkeypatch, capsys):
     script.main()
     out = capsys.readouterr().out
     assert "camera rays, first hits" in out and "height rays, all crossings" in out
+
+
+def test_scan_resolution_benchmark_runs_and_measures(capsys):
+    """benchmarks/scan_resolution.py on two frames of the tiny dataset at two image sizes:
+    more pixels give more scan points, the heights on the scan stay within millimetres of
+    the heights on the true surface, and every ray that finds the truth is counted."""
+    spec = importlib.util.spec_from_file_location(
+        "scan_resolution", ROOT / "benchmarks" / "scan_resolution.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    rows = script.main(
+        ["--preset", "tiny", "--sizes", "48x36", "64x48", "--frames", "2", "--rounds", "1"]
+    )
+    assert [r["size"] for r in rows] == [(48, 36), (64, 48)]
+    assert rows[0]["points"] < rows[1]["points"]
+    for r in rows:
+        assert 0.1 < r["dh_mean_mm"] < 5.0 and r["dh_mean_mm"] < r["dh_p95_mm"] < 15.0
+        assert 0.0 <= r["lost"] < 0.5 and r["ms_per_frame"] > 0
+    assert "|dh| mean" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        script.main(["--preset", "tiny", "--sizes", "96-72"])

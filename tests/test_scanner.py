@@ -66,7 +66,7 @@ def distance_to_front(scan: Scan) -> float:
 
 def test_output_types_and_shapes(scan):
     p = len(scan.points)
-    assert 5000 < p < 25000
+    assert p > 1000
     assert scan.points.shape == (p, 3) and scan.points.dtype == np.float32
     assert scan.normals.shape == (p, 3) and scan.normals.dtype == np.float32
     assert scan.camera.shape == (p,) and scan.camera.dtype == np.int8
@@ -75,6 +75,21 @@ def test_output_types_and_shapes(scan):
     assert np.allclose(np.linalg.norm(scan.normals, axis=1), 1.0, atol=1e-5)
     # Every camera of the ring sees the sphere.
     assert set(np.unique(scan.camera)) == set(range(ScannerConfig().num_cameras))
+
+
+def test_points_per_frame_match_the_spheres_projected_discs(scan):
+    """Each camera sees the sphere as a disc of radius focal * tan(asin(R / D)) pixels; a
+    pixel at a fraction rho of that radius sees the surface at an incidence of about
+    asin(rho) (D >> R), so grazing dropout keeps the integral of keep(asin(rho)) 2 rho d rho
+    of the disc, and the holes take hole_fraction of what is left."""
+    config = ScannerConfig()
+    distance = np.linalg.norm(scan.camera_centers.astype(np.float64), axis=1)
+    focal = (config.image_size[0] / 2) / math.tan(config.fov_y / 2)
+    disc = np.pi * (focal * np.tan(np.arcsin(RADIUS / distance))) ** 2
+    rho = (np.arange(100000) + 0.5) / 100000  # midpoint rule on [0, 1]
+    kept = np.mean(grazing_keep_probability(np.arcsin(rho), config) * 2 * rho)
+    expected = disc.sum() * kept * (1 - config.hole_fraction)
+    assert abs(len(scan.points) / expected - 1) < 0.04, (len(scan.points), expected)
 
 
 def test_expected_depth_sigma_is_millimetre_level():
