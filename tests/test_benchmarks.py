@@ -126,19 +126,24 @@ def test_scan_heights_match_sdf_heights_on_a_synthetic_frame(tiny_frame):
     h_sdf = signed_heights(bench.SurfaceSDF(f.true_verts, f.faces), verts, normals)
     h_true = signed_heights_from_mesh(f.true_verts, f.faces, verts, normals)
     assert (h_sdf - h_true).abs().median() < 1e-4  # both find the true surface's crossings
-    scan = scan_mesh(
-        f.true_verts.numpy(), f.faces.numpy(), ScannerConfig(), np.random.default_rng(0)
-    )
-    h_scan = signed_heights_from_mesh(scan.points, scan.faces, verts, normals)
-    seen = (h_scan > H_MIN + 1e-4) & (h_sdf > H_MIN + 1e-4)
-    assert seen.float().mean() > 0.8
-    # Measured 0.88 mm, signed median -0.56 mm (1.30 and -1.22 mm from the first exit
-    # alone, the innermost of the overlapping camera sheets). What remains is the depth noise
-    # (2 mm along the rays) and the depth-map chords cutting the corners of the true mesh,
-    # an inward bias of about 0.5 mm that a noise-free scan shows too.
-    diff = (h_scan - h_sdf)[seen]
-    assert diff.abs().median() < 1.0e-3
-    assert diff.median() > -0.8e-3
+
+    def scan_minus_sdf(image_size):
+        config = ScannerConfig(image_size=image_size)
+        scan = scan_mesh(f.true_verts.numpy(), f.faces.numpy(), config, np.random.default_rng(0))
+        h_scan = signed_heights_from_mesh(scan.points, scan.faces, verts, normals)
+        seen = (h_scan > H_MIN + 1e-4) & (h_sdf > H_MIN + 1e-4)
+        assert seen.float().mean() > 0.8
+        return (h_scan - h_sdf)[seen]
+
+    # The tutorial's rig (96 x 72): measured 1.17 mm, signed median -0.95 mm. What remains is
+    # the depth noise (2 mm along the rays) and the depth-map chords cutting the corners of
+    # the true mesh, an inward bias that a noise-free scan shows too; finer pixels cut
+    # shorter chords (128 x 96: 0.88 and -0.56 mm).
+    diff = scan_minus_sdf(ScannerConfig().image_size)
+    assert diff.abs().median() < 1.5e-3
+    assert diff.median() > -1.2e-3
+    finer = scan_minus_sdf((128, 96))
+    assert diff.median() < finer.median() < 0 and finer.abs().median() < diff.abs().median()
 
 
 def test_raycast_benchmark_runs_and_checks_its_answers(monkeypatch, capsys):
