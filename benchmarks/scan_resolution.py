@@ -1,10 +1,10 @@
 """What the cameras' resolution costs and buys: the per-frame work of a dataset build, and
 the ground-truth heights it gives, for several image sizes of the same rig.
 
-Per frame a build scans the true surface (`scan_mesh`), samples surface points on the scan
-(`sample_scan_surface`) and measures the fitted template's signed heights on the scan
-(`signed_heights_from_mesh`). This script does exactly that on frames of a dataset, with
-the dataset's frame seeds, for each image size, and reports:
+Per frame a build scans the true surface, samples surface points on the scan and measures
+the fitted template's signed heights on the scan (`data_synth.dataset.build_frame`). This
+script calls that on frames of a dataset, with the dataset's frame seeds, for each image
+size, and reports:
 
 - ms / frame: median over rounds of the CPU time (``time.process_time``, which leaves out
   the time the hypervisor takes) of those three steps, one thread; the sizes take turns
@@ -30,8 +30,7 @@ import time
 import numpy as np
 import torch
 
-from data_synth.dataset import Dataset, _frame_rngs
-from data_synth.scanner import sample_scan_surface, scan_mesh
+from data_synth.dataset import Dataset, _frame_rngs, build_frame
 from minimal_autoavatar.observer import H_MIN, signed_heights_from_mesh
 
 
@@ -43,14 +42,6 @@ def image_size(text: str) -> tuple[int, int]:
         msg = f"sizes are HEIGHTxWIDTH, e.g. 96x72; got {text!r}"
         raise argparse.ArgumentTypeError(msg) from None
     return height, width
-
-
-def build_frame(verts, faces, body, normals, scanner, n_samples, rng):
-    """One frame of a build: its scan and the fitted template's heights on it."""
-    scan = scan_mesh(verts, faces, scanner, rng)
-    sample_scan_surface(scan, n_samples, rng)
-    heights = signed_heights_from_mesh(scan.points, scan.faces, body, normals).numpy()
-    return scan, heights
 
 
 def main(argv=None) -> list[dict]:
@@ -75,24 +66,26 @@ def main(argv=None) -> list[dict]:
         f: signed_heights_from_mesh(true[f].astype(np.float64), faces, body[f], normals[f]).numpy()
         for f in frames
     }
-    scanners = {s: dataclasses.replace(config.scanner, image_size=s) for s in args.sizes}
+    configs = {
+        s: dataclasses.replace(config, scanner=dataclasses.replace(config.scanner, image_size=s))
+        for s in args.sizes
+    }
     cost = {s: [] for s in args.sizes}
     quality = {s: ([], [], []) for s in args.sizes}  # points, |dh|, lost
     for r in range(args.rounds):
-        for size, scanner in scanners.items():
+        for size, frame_config in configs.items():
             # The build's own seeds: at the dataset's size these are its scans.
             rngs = _frame_rngs(config, args.subject, args.motion)
             start = time.process_time()
             out = [
-                build_frame(
-                    true[f], faces, body[f], normals[f], scanner, config.n_surface_samples, rngs[f]
-                )
+                build_frame(frame_config, true[f], faces, body[f], normals[f], rngs[f])
                 for f in frames
             ]
             cost[size].append(1e3 * (time.process_time() - start) / len(frames))
             if r == 0:
                 points, errors, lost = quality[size]
-                for f, (scan, heights) in zip(frames, out, strict=True):
+                for f, (scan, _, _, heights) in zip(frames, out, strict=True):
+                    heights = heights.numpy()
                     on_truth = truth[f] > H_MIN
                     both = on_truth & (heights > H_MIN)
                     points.append(len(scan.points))

@@ -220,6 +220,19 @@ def true_surface_from(template: Template, offsets: torch.Tensor, quats, trans, d
     return verts + dynamic[..., None] * normals
 
 
+def build_frame(config: DatasetConfig, true_verts, faces, fit_verts, fit_normals, rng):
+    """One frame of a build, every draw from ``rng``: the raw scan of the true surface
+    (V, 3), its ``config.n_surface_samples`` surface points with normals, and the signed
+    heights of the fitted template (fit_verts, fit_normals) on the scan (stage-1 ground
+    truth). Returns (scan, points, normals, heights)."""
+    scan = scan_mesh(true_verts, faces, config.scanner, rng)
+    points, normals = sample_scan_surface(scan, config.n_surface_samples, rng)
+    heights = signed_heights_from_mesh(
+        scan.points, scan.faces, fit_verts, fit_normals, h_min=H_MIN, h_max=H_MAX
+    )
+    return scan, points, normals, heights
+
+
 def generate_sequence(
     config: DatasetConfig,
     subject: str,
@@ -260,12 +273,11 @@ def generate_sequence(
     heights = np.zeros((n, template.num_verts), np.float32)
     n_scan_points = np.zeros(n, np.int32)
     for f, rng in enumerate(_frame_rngs(config, subject, motion)):
-        scan = scan_mesh(true_verts[f].numpy(), faces, config.scanner, rng)
-        p, pn = sample_scan_surface(scan, s, rng)
+        scan, p, pn, h = build_frame(
+            config, true_verts[f].numpy(), faces, fit_verts[f], fit_normals[f], rng
+        )
         points[f], point_normals[f] = p, pn.astype(np.float16)
-        heights[f] = signed_heights_from_mesh(
-            scan.points, scan.faces, fit_verts[f], fit_normals[f], h_min=H_MIN, h_max=H_MAX
-        ).numpy()
+        heights[f] = h.numpy()
         n_scan_points[f] = len(scan.points)
         if progress is not None:
             progress.update(1)
