@@ -26,6 +26,7 @@ $(VENV)/.installed: pyproject.toml
 
 data: setup
 	$(BIN)/python -m data_synth build --preset tutorial --if-needed
+	$(BIN)/python -m minimal_autoavatar heights --preset tutorial
 
 demo: setup
 	$(BIN)/python -m minimal_autoavatar demo

@@ -1,17 +1,19 @@
 """What each departure of the tutorial recipe buys: short trainings, one change at a time.
 
-The tutorial model (`train.CONFIGS["tutorial"]`) departs from the paper in four ways
+The tutorial model (`train.CONFIGS["tutorial"]`) departs from the paper in six ways
 (`model.ModelConfig`, `train.StageConfig`): the encoder predicts a change of the heights and
 the decoder's prior sits at the last heights plus that change (``predict_change``: a zero
-network is Hold); the history's missing heights are filled (``fill_holes``); the model is
-trained on the heights read along the observer rays (losses "prior" and "sdf") instead of
-Eq. (3) ("igr"); and a last stage trains on its own 2-step rollouts. One lever that was
-tried and is not shipped is measured too: a further stage on the model's own 3-step
-rollouts (``StageConfig.unroll``, the pushforward). Each variant below
+network is Hold); the history's missing heights are filled (``fill_holes``); the prior
+heights, not those measured on the predicted SDF, are fed back (``feed_back_prior``); the
+model is trained on the heights read along the observer rays (losses "prior" and "sdf")
+instead of Eq. (3) ("igr"), from histories corrupted by noise (``history_noise``); and a
+last stage trains on its own 2-step rollouts. One lever that was tried and is not shipped
+is measured too: a further stage on the model's own 3-step rollouts (``StageConfig.unroll``,
+the pushforward). Each variant below
 trains on the tutorial dataset from scratch for a fraction of the tutorial budget
 (``--scale``, default 0.25 of the iterations of each stage), and all are evaluated side by
 side with Hold by `evaluate.evaluate` in heights space (no meshes): the heights read back
-from the predicted SDF after 1 and 8 rollout steps against the scan's and the true
+from the predicted SDF after 1, 8 and 30 rollout steps against the scan's and the true
 surface's heights, both splits, and the effect of a static history (H_t repeated, zero
 derivatives) on the 1-step error of the soft regions.
 
@@ -45,20 +47,29 @@ def variants(scale: float) -> dict[str, object]:
     heights_tf = stages[:2]  # teacher forcing only: the stages before the rollout stage
     n_tf = sum(s.iterations for s in heights_tf)
     igr_its = max(1, n_tf // 4)  # an IGR iteration costs several heights ones
+    noise = stages[0].history_noise
     return {
         "tutorial recipe": full,
         "no rollout stage": dataclasses.replace(full, stages=heights_tf),
         "no sdf term (prior only)": dataclasses.replace(
             full, stages=(dataclasses.replace(stages[0], iterations=n_tf),)
         ),
+        "no history noise": dataclasses.replace(
+            full, stages=tuple(dataclasses.replace(s, history_noise=0.0) for s in stages)
+        ),
+        "no prior feedback (the measured surface, as the paper)": dataclasses.replace(
+            full, model=dataclasses.replace(full.model, feed_back_prior=False)
+        ),
         "no hole filling": dataclasses.replace(
             full,
             stages=heights_tf,
-            model=model_config("Ours", "tutorial", predict_change=True, fill_holes=False),
+            model=dataclasses.replace(full.model, fill_holes=False),
         ),
         "no predicted change (sdf only, template prior)": dataclasses.replace(
             full,
-            stages=(StageConfig(n_tf, 3e-4, TUTORIAL_STAGE1, losses=("sdf",)),),
+            stages=(
+                StageConfig(n_tf, 3e-4, TUTORIAL_STAGE1, losses=("sdf",), history_noise=noise),
+            ),
             model=model_config("Ours", "tutorial", template_prior=True, fill_holes=True),
         ),
         "with a pushforward stage (unroll 3, not shipped)": dataclasses.replace(
@@ -69,7 +80,10 @@ def variants(scale: float) -> dict[str, object]:
             ),
         ),
         "IGR losses (Eq. 3) instead of heights": dataclasses.replace(
-            full, stages=(StageConfig(igr_its, 3e-4, TUTORIAL_STAGE1, losses=("igr",)),)
+            full,
+            stages=(
+                StageConfig(igr_its, 3e-4, TUTORIAL_STAGE1, losses=("igr",), history_noise=noise),
+            ),
         ),
     }
 
@@ -99,25 +113,29 @@ def main(argv=None) -> int:
             print(f"trained '{name}' ({its} iterations) in {wall:.0f} s wall, {cpu:.0f} s CPU")
     lines = [
         "| variant | iterations | train wall / CPU (s) | split | 1 step vs scan (mm) | 1 step vs "
-        "true (mm) | 8 steps vs true (mm) | static history, soft 1 step (mm) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "true (mm) | 8 steps vs true (mm) | 30 steps vs true (mm) | static history, soft 1 step "
+        "(mm) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-    hold = Reference("hold", ds.template(subject))
+    tpl = ds.template(subject)
+    steps = (1, 8, 30)
     for split_i, split in enumerate(SPLITS):
-        result = evaluate([hold], ds, subject, (split,), steps=(1, 8), resolution=None)
-        lines.append(
-            f"| Hold | - | - | {split} | {result.value('Hold', split, 1, 'heights_mm'):.2f} | "
-            f"{result.value('Hold', split, 1, 'oracle_mm'):.2f} | "
-            f"{result.value('Hold', split, 8, 'oracle_mm'):.2f} | - |"
-        )
+        refs = [Reference("hold", tpl), Reference("template", tpl)]
+        result = evaluate(refs, ds, subject, (split,), steps=steps, resolution=None)
+        for name in ("Hold", "Template"):
+            lines.append(
+                f"| {name} | - | - | {split} | {result.value(name, split, 1, 'heights_mm'):.2f} | "
+                + " | ".join(f"{result.value(name, split, k, 'oracle_mm'):.2f}" for k in steps)
+                + " | - |"
+            )
         for model, row in zip(models, rows, strict=True):
-            r = evaluate([model], ds, subject, (split,), steps=(1, 8), resolution=None)
+            r = evaluate([model], ds, subject, (split,), steps=steps, resolution=None)
             v = model.config.variant
             lines.append(
                 f"| {row[0]} | {row[1]} | {row[2]:.0f} / {row[3]:.0f} | {split} | "
                 f"{r.value(v, split, 1, 'heights_mm'):.2f} | "
-                f"{r.value(v, split, 1, 'oracle_mm'):.2f} | "
-                f"{r.value(v, split, 8, 'oracle_mm'):.2f} | {row[4 + split_i]:+.2f} |"
+                + " | ".join(f"{r.value(v, split, k, 'oracle_mm'):.2f}" for k in steps)
+                + f" | {row[4 + split_i]:+.2f} |"
             )
     table = "\n".join(lines) + "\n"
     print(table)

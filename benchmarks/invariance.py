@@ -20,8 +20,9 @@ from pathlib import Path
 import torch
 
 from data_synth.dataset import Dataset
-from minimal_autoavatar.geometry import quat_from_axis_angle, quat_mul, quat_rotate
+from geometry3d import quat_from_axis_angle, quat_mul, quat_rotate
 from minimal_autoavatar.pretrained import SHIPPED
+from minimal_autoavatar.targets import scan_heights
 from minimal_autoavatar.train import TrainConfig, load_checkpoint, load_model
 
 
@@ -46,7 +47,7 @@ def main(argv=None) -> int:
     model, _ = load_model(args.checkpoint, ds)
     seq = ds.sequence(config.subject, args.motion)
     T, a = model.history, args.frame
-    H = seq.gt_heights[a - T : a] if model.uses_heights else None
+    H = scan_heights(ds, config.subject, args.motion)[a - T : a] if model.uses_heights else None
     q, t = seq.fit_quats[a - T : a + 1], seq.fit_trans[a - T : a + 1]
     with torch.no_grad():
         h = model.heights_from_prediction(model.predict(H, q, t))

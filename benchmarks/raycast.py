@@ -23,7 +23,7 @@ import torch
 import trimesh
 
 from data_synth.dataset import Dataset
-from minimal_autoavatar import raycast
+from geometry3d import raycast
 from minimal_autoavatar.observer import H_MAX, H_MIN
 
 

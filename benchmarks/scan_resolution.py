@@ -1,10 +1,11 @@
 """What the cameras' resolution costs and buys: the per-frame work of a dataset build, and
 the ground-truth heights it gives, for several image sizes of the same rig.
 
-Per frame a build scans the true surface, samples surface points on the scan and measures
-the fitted template's signed heights on the scan (`data_synth.dataset.build_frame`). This
-script calls that on frames of a dataset, with the dataset's frame seeds, for each image
-size, and reports:
+Per frame a build scans the true surface and samples surface points on the scan
+(`data_synth.dataset.build_frame`), and the method measures the fitted template's signed
+heights on the scan, its training targets (`minimal_autoavatar.targets`). This script does
+both on frames of a dataset, with the dataset's frame seeds, for each image size, and
+reports:
 
 - ms / frame: median over rounds of the CPU time (``time.process_time``, which leaves out
   the time the hypervisor takes) of those three steps, one thread; the sizes take turns
@@ -77,14 +78,16 @@ def main(argv=None) -> list[dict]:
             # The build's own seeds: at the dataset's size these are its scans.
             rngs = _frame_rngs(config, args.subject, args.motion)
             start = time.process_time()
-            out = [
-                build_frame(frame_config, true[f], faces, body[f], normals[f], rngs[f])
-                for f in frames
-            ]
+            out = []
+            for f in frames:
+                scan, _, _ = build_frame(frame_config, true[f], faces, rngs[f])
+                out.append(
+                    (scan, signed_heights_from_mesh(scan.points, scan.faces, body[f], normals[f]))
+                )
             cost[size].append(1e3 * (time.process_time() - start) / len(frames))
             if r == 0:
                 points, errors, lost = quality[size]
-                for f, (scan, _, _, heights) in zip(frames, out, strict=True):
+                for f, (scan, heights) in zip(frames, out, strict=True):
                     heights = heights.numpy()
                     on_truth = truth[f] > H_MIN
                     both = on_truth & (heights > H_MIN)

@@ -32,6 +32,7 @@ from data_synth.dataset import Dataset
 from minimal_autoavatar import meshing
 from minimal_autoavatar.model import AutoAvatar
 from minimal_autoavatar.pretrained import load_tutorial_model
+from minimal_autoavatar.targets import scan_heights
 from minimal_autoavatar.train import Frames, get_config, training_step
 
 
@@ -59,7 +60,8 @@ def training(config_name: str, iterations: int, warmup: int) -> dict[int, list[f
         for it in range(warmup + iterations):
             motion, u = pairs[int(torch.randint(len(pairs), (1,), generator=g))]
             t0 = time.perf_counter()
-            terms = training_step(model, frames.sequence(motion), u, stage, g)
+            seq, scan_h = frames.sequence(motion), frames.heights(motion)
+            terms = training_step(model, seq, scan_h, u, stage, g)
             opt.zero_grad(set_to_none=True)
             terms["total"].backward()
             opt.step()
@@ -76,7 +78,8 @@ def meshing_speed(resolution: int, repeats: int) -> dict:
     seq = dataset.sequence(subject, "jumping_jacks")
     a, T = 40, model.history
     with torch.no_grad():
-        pred = model.predict(seq.gt_heights[a - T : a], seq.fit_quats[a - T : a + 1],
+        pred = model.predict(scan_heights(dataset, subject, "jumping_jacks")[a - T : a],
+                             seq.fit_quats[a - T : a + 1],
                              seq.fit_trans[a - T : a + 1]).detach()  # fmt: skip
     lo, hi = pred.bounds(0.1)
     bounds = (lo.numpy(), hi.numpy())

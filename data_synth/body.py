@@ -41,7 +41,7 @@ from skimage.measure import marching_cubes
 
 from data_synth.skeleton import JOINT_INDEX, JOINT_NAMES, NUM_JOINTS, forward_kinematics
 from data_synth.subjects import SOFT_REGIONS, Subject, get_subject
-from minimal_autoavatar.geometry import check_shape, quat_to_matrix, vertex_normals
+from geometry3d import check_shape, quat_to_matrix, vertex_normals
 
 __all__ = [
     "PART_NAMES",

@@ -5,20 +5,24 @@ One sequence is one subject performing one motion. Building it runs the whole wo
     motion (true pose) -> posed template + personal offsets -> soft-tissue dynamics
     -> true surface -> virtual depth cameras -> raw scan -> surface samples
     true pose -> smooth fitting errors -> fitted pose (all a model ever sees)
-    fitted template x raw scan -> ground-truth signed heights (stage-1 training)
 
-What a model trains on is stored (fitted poses, scan surface samples with normals,
-ground-truth heights); what only oracle metrics need is stored too (true poses and
-dynamic offsets, from which the true surface in template topology is recomputed
-exactly). A raw scan mesh is not stored: every frame's scan is drawn from its own
-seed, so :meth:`Dataset.scan` regenerates it bit for bit when a notebook or an export
-needs one.
+The world knows nothing of the method that learns from it. It stores two things per
+sequence, in two files:
 
-Files: ``<root>/<preset>/<subject>/<motion>.npz`` and ``<root>/<preset>/manifest.json``
-(format version, config, seed, generator version, per-file sha256). The manifest is
-written last, so an interrupted build never looks complete. The root is, in order:
-the ``root`` argument, ``$AUTOAVATAR_DATA``, ``data/`` in a source checkout,
-``~/.cache/minimal-autoavatar``.
+* what a capture gives (`Sequence`, ``<motion>.npz``): the fitted poses, and the raw scans'
+  surface samples with normals. A raw scan mesh is not stored: every frame's scan is drawn
+  from its own seed, so :meth:`Dataset.scan` / :meth:`Dataset.scans` regenerate it bit for
+  bit (a method computes its training targets from them);
+* what no capture gives (`Oracle`, ``<motion>.oracle.npz``): the true poses and the true
+  soft-tissue offsets, from which the true surface in template topology is recomputed
+  exactly. Only oracle metrics and figures read it.
+
+Files: ``<root>/<preset>/<subject>/<motion>.npz``, ``<motion>.oracle.npz`` and
+``<root>/<preset>/manifest.json`` (format version, config, seed, generator version,
+per-file sha256). The manifest is written last, so an interrupted build never looks
+complete; a file that is missing, truncated or corrupt is named, and only its sequence is
+rebuilt (`repair`). The root is, in order: the ``root`` argument, ``$AUTOAVATAR_DATA``,
+``data/`` in a source checkout, ``~/.cache/minimal-autoavatar``.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import multiprocessing
 import os
 import time
 import zipfile
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -41,8 +46,6 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from minimal_autoavatar.observer import H_MAX, H_MIN, signed_heights_from_mesh
-
 from .body import Template, build_template, pose_template
 from .fits import fit_poses
 from .motions import MOTION_NAMES, make_motion
@@ -50,7 +53,7 @@ from .scanner import Scan, ScannerConfig, sample_scan_surface, scan_mesh
 from .softtissue import simulate, tissue_params
 from .subjects import SUBJECTS, get_subject, personal_offsets
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 DATA_ENV = "AUTOAVATAR_DATA"
 _REPO = Path(__file__).resolve().parent.parent
 
@@ -136,18 +139,15 @@ def default_root() -> Path:
     return Path.home() / ".cache" / "minimal-autoavatar"
 
 
-# The modules of the method that the world's data depend on: the geometry, the ground-truth
-# heights and the ray casting of both cameras and heights.
-_SHARED_SOURCES = ("geometry.py", "observer.py", "raycast.py")
-
-
 def generator_version() -> str:
-    """sha256 of the world's source code (with the two modules of `minimal_autoavatar` it
-    uses): data built by other code is stale."""
+    """sha256 of the world's source code and of the shared layer it builds on
+    (`geometry3d`: rotations, normals, ray casting): data built by other code is stale."""
+    import geometry3d
+
     h = hashlib.sha256()
     here = Path(__file__).parent
     sources = [p for p in sorted(here.glob("*.py")) if p.name not in ("__main__.py", "stats.py")]
-    sources += [here.parent / "minimal_autoavatar" / name for name in _SHARED_SOURCES]
+    sources += sorted(Path(geometry3d.__file__).parent.glob("*.py"))
     for path in sources:  # __main__.py and stats.py write no data
         h.update(path.name.encode() + b"\0" + path.read_bytes())
     return h.hexdigest()[:16]
@@ -220,17 +220,14 @@ def true_surface_from(template: Template, offsets: torch.Tensor, quats, trans, d
     return verts + dynamic[..., None] * normals
 
 
-def build_frame(config: DatasetConfig, true_verts, faces, fit_verts, fit_normals, rng):
+def build_frame(config: DatasetConfig, true_verts, faces, rng):
     """One frame of a build, every draw from ``rng``: the raw scan of the true surface
-    (V, 3), its ``config.n_surface_samples`` surface points with normals, and the signed
-    heights of the fitted template (fit_verts, fit_normals) on the scan (stage-1 ground
-    truth). Returns (scan, points, normals, heights)."""
+    (V, 3) and its ``config.n_surface_samples`` surface points with normals. Returns
+    (scan, points, normals). The scan is drawn first, so that `Dataset.scan` regenerates
+    it from a fresh generator of the same seed."""
     scan = scan_mesh(true_verts, faces, config.scanner, rng)
     points, normals = sample_scan_surface(scan, config.n_surface_samples, rng)
-    heights = signed_heights_from_mesh(
-        scan.points, scan.faces, fit_verts, fit_normals, h_min=H_MIN, h_max=H_MAX
-    )
-    return scan, points, normals, heights
+    return scan, points, normals
 
 
 def generate_sequence(
@@ -240,7 +237,8 @@ def generate_sequence(
     progress=None,
     template: Template | None = None,
 ) -> dict:
-    """All stored arrays of one sequence (numpy, float32 unless noted).
+    """All stored arrays of one sequence (numpy, float32 unless noted): {"capture": the
+    arrays of `Sequence`, "oracle": those of `Oracle`}.
 
     template: the subject's template at ``config.template_size`` if the caller already has
     it (a build's worker gets it from the one that built it); built (or taken from the
@@ -265,33 +263,30 @@ def generate_sequence(
         # whose posing is the one just done (same inputs, same bits): not done twice.
         dynamic = torch.as_tensor(dynamic, dtype=torch.float32)
         true_verts = skinned + dynamic[..., None] * normals
-        fit_verts, fit_normals = pose_template(template, fit_q, fit_t)
     faces = template.faces.numpy()
     n, s = config.n_frames, config.n_surface_samples
     points = np.zeros((n, s, 3), np.float32)
     point_normals = np.zeros((n, s, 3), np.float16)
-    heights = np.zeros((n, template.num_verts), np.float32)
     n_scan_points = np.zeros(n, np.int32)
     for f, rng in enumerate(_frame_rngs(config, subject, motion)):
-        scan, p, pn, h = build_frame(
-            config, true_verts[f].numpy(), faces, fit_verts[f], fit_normals[f], rng
-        )
+        scan, p, pn = build_frame(config, true_verts[f].numpy(), faces, rng)
         points[f], point_normals[f] = p, pn.astype(np.float16)
-        heights[f] = h.numpy()
         n_scan_points[f] = len(scan.points)
         if progress is not None:
             progress.update(1)
-    return {
+    capture = {
         "fit_quats": fit_q.numpy().astype(np.float32),
         "fit_trans": fit_t.numpy().astype(np.float32),
+        "scan_points": points,
+        "scan_normals": point_normals,
+        "n_scan_points": n_scan_points,
+    }
+    oracle = {
         "true_quats": mot.local_quats.numpy().astype(np.float32),
         "true_trans": mot.root_trans.numpy().astype(np.float32),
         "dynamic_offsets": dynamic.numpy().astype(np.float32),
-        "scan_points": points,
-        "scan_normals": point_normals,
-        "gt_heights": heights,
-        "n_scan_points": n_scan_points,
     }
+    return {"capture": capture, "oracle": oracle}
 
 
 def _write_npz(path: Path, arrays: dict) -> None:
@@ -366,6 +361,11 @@ def _single_threaded(counter=None) -> None:
         os.sched_setaffinity(0, {cores[k % len(cores)]})
 
 
+def sequence_files(subject: str, motion: str) -> tuple[str, str]:
+    """The two files of a sequence, relative to the preset's folder: (capture, oracle)."""
+    return f"{subject}/{motion}.npz", f"{subject}/{motion}.oracle.npz"
+
+
 def _write_sequence(
     folder: Path,
     config: DatasetConfig,
@@ -375,7 +375,13 @@ def _write_sequence(
     template: Template | None = None,
 ):
     arrays = generate_sequence(config, subject, motion, bar, template)
-    _write_npz(folder / subject / f"{motion}.npz", arrays)
+    capture, oracle = sequence_files(subject, motion)
+    _write_npz(folder / capture, arrays["capture"])
+    _write_npz(folder / oracle, arrays["oracle"])
+
+
+def _jobs(config: DatasetConfig) -> list[tuple[str, str]]:
+    return [(s, m) for s in config.subjects for m in config.motions]
 
 
 def build(
@@ -383,20 +389,26 @@ def build(
     root: str | Path | None = None,
     quiet: bool = False,
     workers: int | None = None,
+    only: list[tuple[str, str]] | None = None,
 ) -> Path:
     """Generate a preset's dataset under ``root``; returns the preset's folder.
 
     Deterministic: the same preset and code write byte-identical files, whatever the
     number of ``workers`` (processes; default: one per usable core, one for small presets).
+    only: (subject, motion) pairs to (re)generate, keeping the other files as they are
+    (`repair` passes the broken ones); default: every sequence.
     """
     config = get_config(preset)
     folder = Path(root or default_root()) / preset
     folder.mkdir(parents=True, exist_ok=True)
     manifest_path = folder / "manifest.json"
+    kept = {}
+    if only is not None and manifest_path.exists():
+        kept = json.loads(manifest_path.read_text()).get("files", {})
     manifest_path.unlink(missing_ok=True)  # incomplete until the new manifest is written
     t0 = time.perf_counter()
     generator = generator_version()  # of the code that runs now, not of later edits
-    jobs = [(s, m) for s in config.subjects for m in config.motions]
+    jobs = _jobs(config) if only is None else [j for j in _jobs(config) if j in set(only)]
     for subject in config.subjects:
         (folder / subject).mkdir(exist_ok=True)
     total = len(jobs) * config.n_frames
@@ -406,7 +418,8 @@ def build(
         workers = 1 if total < 1000 else _usable_cores()
     workers = max(1, min(workers, len(jobs)))
     threads = torch.get_num_threads()
-    with tqdm(total=total, desc=f"building {preset}", unit="frame", disable=quiet) as bar:
+    verb = "building" if only is None else "repairing"
+    with tqdm(total=total, desc=f"{verb} {preset}", unit="frame", disable=quiet) as bar:
         if workers == 1:
             torch.set_num_threads(1)  # small per-frame tensors: threads only add overhead
             try:
@@ -416,6 +429,7 @@ def build(
                 torch.set_num_threads(threads)
         else:
             ctx = multiprocessing.get_context("spawn")
+            subjects = sorted({s for s, _ in jobs})
             with (
                 _single_threaded_children(),
                 ProcessPoolExecutor(
@@ -425,9 +439,9 @@ def build(
                 # Each template is built once, by one worker, in parallel with the others,
                 # and handed to every job of its subject (otherwise every worker builds
                 # every subject's template).
-                sizes = [config.template_size] * len(config.subjects)
-                built = pool.map(build_template, config.subjects, sizes)
-                templates = dict(zip(config.subjects, built, strict=True))
+                sizes = [config.template_size] * len(subjects)
+                built = pool.map(build_template, subjects, sizes)
+                templates = dict(zip(subjects, built, strict=True))
                 # Longest first (the cost of a frame grows with the template), so that the
                 # workers finish together; a stable sort keeps the order of equal jobs.
                 order = sorted(jobs, key=lambda job: -templates[job[0]].num_verts)
@@ -439,9 +453,15 @@ def build(
                     fut.result()
                     bar.update(config.n_frames)
     files = {}
-    for subject, motion in jobs:
-        rel = f"{subject}/{motion}.npz"
-        files[rel] = {"sha256": _sha256(folder / rel), "bytes": (folder / rel).stat().st_size}
+    written = {rel for job in jobs for rel in sequence_files(*job)}
+    for job in _jobs(config):
+        for rel in sequence_files(*job):
+            if rel in written or rel not in kept:
+                files[rel] = {
+                    "sha256": _sha256(folder / rel), "bytes": (folder / rel).stat().st_size
+                }  # fmt: skip
+            else:
+                files[rel] = kept[rel]
     manifest = {
         "format_version": FORMAT_VERSION,
         "preset": preset,
@@ -454,10 +474,10 @@ def build(
     tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     os.replace(tmp, manifest_path)
     if not quiet:
-        size = sum(f["bytes"] for f in files.values()) / 2**20
+        size = sum(files[rel]["bytes"] for rel in written) / 2**20
         print(
-            f"{preset}: {len(files)} sequences, {total} frames, {size:.1f} MiB in "
-            f"{time.perf_counter() - t0:.1f} s -> {folder}"
+            f"{preset}: {len(jobs)} sequences ({len(written)} files), {total} frames, "
+            f"{size:.1f} MiB in {time.perf_counter() - t0:.1f} s -> {folder}"
         )
     return folder
 
@@ -465,17 +485,17 @@ def build(
 # -------------------------------------------------------------------------- loading
 
 
-def verify(preset: str, root: str | Path | None = None, check_hashes: bool = True) -> list[str]:
-    """Problems with a preset's files on disk (empty list: ready to use)."""
+def _check(preset: str, root, check_hashes: bool) -> tuple[list[str], dict[str, str]]:
+    """(problems of the whole preset, {file: its problem}); both empty: ready to use."""
     config = get_config(preset)
     folder = Path(root or default_root()) / preset
     path = folder / "manifest.json"
     if not path.exists():
-        return [f"no dataset at {folder} (no manifest.json)"]
+        return [f"no dataset at {folder} (no manifest.json)"], {}
     try:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as err:
-        return [f"{path} is not valid JSON ({err})"]
+        return [f"{path} is not valid JSON ({err})"], {}
     problems = []
     if manifest.get("format_version") != FORMAT_VERSION:
         problems.append(
@@ -485,20 +505,49 @@ def verify(preset: str, root: str | Path | None = None, check_hashes: bool = Tru
         problems.append("built with another configuration of this preset (stale)")
     if manifest.get("generator") != generator_version():
         problems.append("built by another version of data_synth (stale)")
-    expected = {f"{s}/{m}.npz" for s in config.subjects for m in config.motions}
-    if set(manifest.get("files", {})) != expected:
+    expected = {rel for job in _jobs(config) for rel in sequence_files(*job)}
+    files = manifest.get("files", {})
+    if set(files) != expected:
         problems.append("the manifest lists other files than the preset has")
-    for rel, meta in manifest.get("files", {}).items():
+    broken = {}
+    for rel, meta in files.items():
         p = folder / rel
         if not p.exists():
-            problems.append(f"{rel} is missing")
+            broken[rel] = f"{rel} is missing"
         elif p.stat().st_size != meta["bytes"]:
-            problems.append(
-                f"{rel} has {p.stat().st_size} bytes, expected {meta['bytes']} (truncated?)"
-            )
+            size = p.stat().st_size
+            broken[rel] = f"{rel} has {size} bytes, expected {meta['bytes']} (truncated?)"
         elif check_hashes and _sha256(p) != meta["sha256"]:
-            problems.append(f"{rel} does not match its sha256 (corrupt or modified)")
-    return problems
+            broken[rel] = f"{rel} does not match its sha256 (corrupt or modified)"
+    return problems, broken
+
+
+def verify(preset: str, root: str | Path | None = None, check_hashes: bool = True) -> list[str]:
+    """Problems with a preset's files on disk (empty list: ready to use)."""
+    problems, broken = _check(preset, root, check_hashes)
+    return problems + list(broken.values())
+
+
+def repair(preset: str, root: str | Path | None = None, quiet: bool = False) -> list[str]:
+    """Make a preset's dataset usable, doing as little as possible: nothing when it verifies;
+    only the sequences with a missing, truncated or corrupt file when the rest of it is
+    sound; a full build otherwise. Returns the problems it found (empty: nothing done)."""
+    problems, broken = _check(preset, root, check_hashes=True)
+    if problems:
+        if not quiet:
+            print(f"The '{preset}' dataset needs building ({problems[0]}); building it now.")
+        build(preset, root, quiet=quiet)
+    elif broken:
+        config = get_config(preset)
+        only = [j for j in _jobs(config) if any(f in broken for f in sequence_files(*j))]
+        if not quiet:
+            print(
+                f"The '{preset}' dataset has {len(broken)} broken file(s) ("
+                + "; ".join(broken.values())
+                + f"); rebuilding {', '.join(f'{s}/{m}' for s, m in only)} only."
+            )
+        build(preset, root, quiet=quiet, only=only)
+    return problems + list(broken.values())
 
 
 def manifest_hash(preset: str, root: str | Path | None = None) -> str:
@@ -516,26 +565,20 @@ def manifest_hash(preset: str, root: str | Path | None = None) -> str:
 
 @dataclass
 class Sequence:
-    """The stored arrays of one sequence as torch tensors (see :func:`generate_sequence`).
+    """What a capture of one sequence gives, as torch tensors (see :func:`generate_sequence`).
 
     fit_quats (N, 24, 4), fit_trans (N, 3): the fitted poses, the model's only pose input.
-    true_quats, true_trans: the true poses (oracle metrics only).
-    dynamic_offsets (N, V): true soft-tissue offsets along the posed normals, metres.
-    scan_points, scan_normals (N, S, 3): scan surface samples and their estimated normals.
-    gt_heights (N, V): signed heights of the fitted template on the raw scan, metres.
+    scan_points, scan_normals (N, S, 3): raw scan surface samples and their estimated normals.
     n_scan_points (N,): raw scan size per frame.
+    The raw scans themselves: `Dataset.scans`. The truth behind them: `Oracle`.
     """
 
     subject: str
     motion: str
     fit_quats: torch.Tensor
     fit_trans: torch.Tensor
-    true_quats: torch.Tensor
-    true_trans: torch.Tensor
-    dynamic_offsets: torch.Tensor
     scan_points: torch.Tensor
     scan_normals: torch.Tensor
-    gt_heights: torch.Tensor
     n_scan_points: torch.Tensor
 
     @property
@@ -543,9 +586,34 @@ class Sequence:
         return self.fit_quats.shape[0]
 
 
+@dataclass
+class Oracle:
+    """What no capture gives, for oracle metrics and figures only.
+
+    true_quats (N, 24, 4), true_trans (N, 3): the true poses (the fitted ones are these
+    plus smooth fitting errors). dynamic_offsets (N, V): the true soft-tissue offsets along
+    the posed normals, metres (`Dataset.true_surface` poses them).
+    """
+
+    subject: str
+    motion: str
+    true_quats: torch.Tensor
+    true_trans: torch.Tensor
+    dynamic_offsets: torch.Tensor
+
+
+def _load_npz(path: Path) -> dict[str, torch.Tensor]:
+    with np.load(path) as z:
+        return {
+            k: torch.from_numpy(z[k].astype(np.float32) if z[k].dtype == np.float16 else z[k])
+            for k in z.files
+        }
+
+
 class Dataset:
     """A verified dataset on disk. ``Dataset("tutorial")`` builds it first when missing or
-    stale (``build_if_needed=False`` raises :class:`DatasetError` instead)."""
+    stale, and rebuilds only the broken sequences when a file is missing or corrupt
+    (`repair`); ``build_if_needed=False`` raises :class:`DatasetError` instead."""
 
     def __init__(
         self,
@@ -567,10 +635,10 @@ class Dataset:
                     + f". Rebuild it with: python -m data_synth build --preset {preset}"
                     + (f" --root {self.root}" if root else "")
                 )
-            print(f"The '{preset}' dataset needs building ({problems[0]}); building it now.")
-            build(preset, self.root)
+            repair(preset, self.root)
         self.splits = splits(self.config)
         self._cache: dict[tuple[str, str], Sequence] = {}
+        self._oracle: dict[tuple[str, str], Oracle] = {}
 
     def __repr__(self) -> str:
         c = self.config
@@ -591,35 +659,42 @@ class Dataset:
         """(V,) metres: where the subject's true surface sits off the template at rest."""
         return personal_offsets(self.template(subject), get_subject(subject))
 
-    def sequence(self, subject: str, motion: str) -> Sequence:
+    def check_names(self, subject: str, motion: str) -> None:
         if subject not in self.config.subjects or motion not in self.config.motions:
             raise ValueError(
                 f"no sequence {subject}/{motion} in '{self.preset}': subjects "
                 f"{list(self.config.subjects)}, motions {list(self.config.motions)}."
             )
+
+    def sequence(self, subject: str, motion: str) -> Sequence:
+        """What the capture of subject/motion gives (fitted poses, scan samples)."""
+        self.check_names(subject, motion)
         key = (subject, motion)
         if key not in self._cache:
-            with np.load(self.folder / subject / f"{motion}.npz") as z:
-                arrays = {
-                    k: torch.from_numpy(
-                        z[k].astype(np.float32) if z[k].dtype == np.float16 else z[k]
-                    )
-                    for k in z.files
-                }
+            arrays = _load_npz(self.folder / sequence_files(subject, motion)[0])
             self._cache[key] = Sequence(subject, motion, **arrays)
         return self._cache[key]
 
+    def oracle(self, subject: str, motion: str) -> Oracle:
+        """The truth behind subject/motion (true poses, true soft-tissue offsets)."""
+        self.check_names(subject, motion)
+        key = (subject, motion)
+        if key not in self._oracle:
+            arrays = _load_npz(self.folder / sequence_files(subject, motion)[1])
+            self._oracle[key] = Oracle(subject, motion, **arrays)
+        return self._oracle[key]
+
     def true_surface(self, subject: str, motion: str) -> torch.Tensor:
-        """(N, V, 3) metres: the true surface in template topology, every frame."""
-        seq = self.sequence(subject, motion)
+        """(N, V, 3) metres: the true surface in template topology, every frame (oracle)."""
+        truth = self.oracle(subject, motion)
         template = self.template(subject)
         with torch.no_grad():
             return true_surface_from(
                 template,
                 self.personal_offsets(subject),
-                seq.true_quats,
-                seq.true_trans,
-                seq.dynamic_offsets,
+                truth.true_quats,
+                truth.true_trans,
+                truth.dynamic_offsets,
             )
 
     def fitted_body(self, subject: str, motion: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -632,9 +707,18 @@ class Dataset:
         """The raw scan of one frame, regenerated from its seed (identical to the build's)."""
         if not 0 <= frame < self.config.n_frames:
             raise ValueError(f"frame must be in [0, {self.config.n_frames}), got {frame}.")
-        verts = self.true_surface(subject, motion)[frame].numpy()
-        rng = _frame_rngs(self.config, subject, motion)[frame]
-        return scan_mesh(verts, self.template(subject).faces.numpy(), self.config.scanner, rng)
+        return next(self.scans(subject, motion, frames=[frame]))
+
+    def scans(self, subject: str, motion: str, frames=None) -> Iterator[Scan]:
+        """The raw scans of subject/motion, one per frame of ``frames`` (default: all), each
+        regenerated from its seed (identical to the build's), the true surface posed once."""
+        self.check_names(subject, motion)
+        frames = range(self.config.n_frames) if frames is None else frames
+        verts = self.true_surface(subject, motion).numpy()
+        rngs = _frame_rngs(self.config, subject, motion)
+        faces = self.template(subject).faces.numpy()
+        for f in frames:
+            yield scan_mesh(verts[f], faces, self.config.scanner, rngs[f])
 
 
 def available_subjects() -> list[str]:

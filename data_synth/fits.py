@@ -24,7 +24,7 @@ import torch
 from scipy.ndimage import gaussian_filter1d
 
 from data_synth.skeleton import NUM_JOINTS, PARENTS, global_rotations
-from minimal_autoavatar.geometry import (
+from geometry3d import (
     check_shape,
     quat_conjugate,
     quat_from_axis_angle,

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from data_synth.skeleton import JOINT_INDEX, NUM_JOINTS
-from minimal_autoavatar.geometry import quat_from_axis_angle
+from geometry3d import quat_from_axis_angle
 
 __all__ = ["MOTION_NAMES", "Motion", "make_motion", "GRAVITY"]
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from minimal_autoavatar import raycast
+from geometry3d import raycast
 
 __all__ = [
     "ScannerConfig",

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from minimal_autoavatar.geometry import check_shape, quat_mul
+from geometry3d import check_shape, quat_mul
 
 JOINT_NAMES: tuple[str, ...] = (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee",
@@ -51,7 +51,7 @@ def forward_kinematics(
 
 
 def _rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """`minimal_autoavatar.geometry.quat_rotate`: the same operations in the same order, so
+    """`geometry3d.quat_rotate`: the same operations in the same order, so
     the same bits, but broadcasting with numpy's shape rule instead of
     ``torch.broadcast_shapes``, whose first call imports sympy (half a second per process)."""
     shape = np.broadcast_shapes(tuple(q.shape[:-1]), tuple(v.shape[:-1]))

@@ -39,7 +39,7 @@ import torch
 
 from data_synth.body import PART_NAMES, Template
 from data_synth.subjects import Subject, get_subject
-from minimal_autoavatar.geometry import check_shape
+from geometry3d import check_shape
 
 __all__ = [
     "TissueParams",

@@ -99,7 +99,7 @@ def dynamics_stats(ds: Dataset) -> dict[tuple[str, str, str], tuple[float, float
     for subject in ds.config.subjects:
         member = ds.template(subject).soft_regions.numpy() > 0.5
         for motion in ds.config.motions:
-            s = np.abs(ds.sequence(subject, motion).dynamic_offsets.numpy()) * 1000
+            s = np.abs(ds.oracle(subject, motion).dynamic_offsets.numpy()) * 1000
             for r, region in enumerate(SOFT_REGIONS):
                 vals = s[:, member[:, r]]
                 out[subject, motion, region] = (

@@ -1,8 +1,10 @@
-"""Command line: ``python -m minimal_autoavatar {demo,train,rollout,export-model}``.
+"""Command line: ``python -m minimal_autoavatar COMMAND``, COMMAND one of:
 
 demo            the README's main command: the tutorial dataset, the shipped model, a rollout
                 beside the ground truth and the model's recorded metrics (in fast mode: the
                 tiny dataset and a model trained on the spot)
+heights         python -m minimal_autoavatar heights --preset tutorial: compute (or verify)
+                the training targets, the signed heights on every raw scan (`targets`)
 train           python -m minimal_autoavatar train --config tutorial [--device cpu|cuda|mps]
 rollout         python -m minimal_autoavatar rollout [--checkpoint FILE] --motion one_leg_loose
 export-model    python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
@@ -38,6 +40,7 @@ def _rollout_and_write(
     """Roll the model out for n frames from ``start`` (fed the dataset's heights of the T frames
     before it) and write its meshes beside the true surface (`rollout.write_rollout`)."""
     from .rollout import rollout, write_rollout
+    from .targets import scan_heights
 
     seq = ds.sequence(subject, motion)
     T = model.history
@@ -47,7 +50,7 @@ def _rollout_and_write(
         seq.fit_trans,
         start,
         n,
-        history=seq.gt_heights[start - T : start],
+        history=scan_heights(ds, subject, motion)[start - T : start],
         mesh_resolution=resolution,
         progress=True,
     )
@@ -183,6 +186,20 @@ def evaluate_command(out: Path, resolution: int | None, max_rollouts: int | None
     return 0
 
 
+def heights_command(preset: str, root: Path | None) -> int:
+    from data_synth.dataset import Dataset
+
+    from . import targets
+
+    ds = Dataset(preset, root)
+    problems, broken = targets.check(ds)
+    if not problems and not broken:
+        print(f"signed heights of '{preset}': up to date at {targets.folder(ds)} (verified)")
+        return 0
+    targets.ScanHeights(ds)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m minimal_autoavatar",
@@ -192,6 +209,10 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="the tutorial pipeline, end to end")
     d.add_argument("--out", type=Path, default=Path("outputs/demo"))
+
+    h = sub.add_parser("heights", help="compute or verify the signed heights of a preset")
+    h.add_argument("--preset", default="tutorial", help="a data_synth preset")
+    h.add_argument("--data-root", type=Path, default=None, help="where the datasets live")
 
     from .train import CONFIGS
 
@@ -223,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.command == "demo":
         return demo(args.out)
+    if args.command == "heights":
+        return heights_command(args.preset, args.data_root)
     if args.command == "train":
         from .train import train
 

@@ -45,7 +45,7 @@ import torch
 import torch.nn as nn
 from torch.nn.utils.parametrizations import weight_norm
 
-from minimal_autoavatar.geometry import check_shape
+from geometry3d import check_shape
 
 __all__ = [
     "knn",

@@ -42,7 +42,7 @@ from dataclasses import dataclass, replace
 import torch
 import torch.nn as nn
 
-from minimal_autoavatar.geometry import (
+from geometry3d import (
     check_shape,
     quat_conjugate,
     quat_mul,
@@ -89,7 +89,7 @@ def _check_unit(name: str, q: torch.Tensor) -> None:
     if q.numel() and float((q.norm(dim=-1) - 1.0).abs().max()) > 1e-3:
         raise ValueError(
             f"{name} must hold unit quaternions (w, x, y, z); normalise them first "
-            "(geometry.quat_normalize)."
+            "(geometry3d.quat_normalize)."
         )
 
 

@@ -52,6 +52,7 @@ from minimal_autoavatar.metrics import (
 from minimal_autoavatar.model import FROZEN_PARTS, AutoAvatar
 from minimal_autoavatar.observer import signed_heights_from_mesh
 from minimal_autoavatar.rollout import predicted_mesh, rollout
+from minimal_autoavatar.targets import scan_heights
 
 __all__ = [
     "STEPS",
@@ -92,10 +93,18 @@ def predictor_name(predictor) -> str:
 
 
 def rollout_predictor(
-    predictor, seq, start: int, n_steps: int, resolution: int | None, mesh_steps=()
+    predictor,
+    seq,
+    scan_h: torch.Tensor,
+    start: int,
+    n_steps: int,
+    resolution: int | None,
+    mesh_steps=(),
 ) -> tuple[torch.Tensor, dict[int, tuple[np.ndarray, np.ndarray]]]:
     """Frames start .. start + n_steps - 1 of ``seq`` predicted from the ground-truth heights
     of the frames before ``start`` alone.
+
+    scan_h: (N, V) the sequence's heights on the raw scans (`targets.scan_heights`).
 
     predictor: a `Reference` or an `AutoAvatar` (pose-only models predict every frame from
     its poses; the full model rolls out on its own heights, features of FROZEN_PARTS frozen).
@@ -107,7 +116,7 @@ def rollout_predictor(
     if isinstance(predictor, Reference):
         tpl = predictor.template
         if predictor.kind == "hold":
-            h = fill_missing_heights(seq.gt_heights[start - 1], tpl.faces)
+            h = fill_missing_heights(scan_h[start - 1], tpl.faces)
         else:
             h = torch.zeros(tpl.num_verts)
         for k in range(1, n_steps + 1):
@@ -124,9 +133,7 @@ def rollout_predictor(
                 meshes[frame - start + 1] = predicted_mesh(pred, resolution)
 
         T = model.history
-        result = rollout(
-            model, q, t, start, n_steps, seq.gt_heights[start - T : start], callback=keep
-        )
+        result = rollout(model, q, t, start, n_steps, scan_h[start - T : start], callback=keep)
         return result.heights, meshes
     T = model.history
     with torch.no_grad():
@@ -200,18 +207,18 @@ def gap_decomposition(dataset, subject: str, motion: str, frames=None) -> dict[s
     """
     from data_synth.dataset import true_surface_from
 
-    seq = dataset.sequence(subject, motion)
+    seq, truth = dataset.sequence(subject, motion), dataset.oracle(subject, motion)
     frames = list(range(seq.n_frames)) if frames is None else list(frames)
     tpl = dataset.template(subject)
     body = ~tpl.part_mask(*FROZEN_PARTS)
     faces = tpl.faces.numpy()
     offsets = dataset.personal_offsets(subject)
     verts, normals = dataset.fitted_body(subject, motion)
-    zero = torch.zeros_like(seq.dynamic_offsets[frames])
+    zero = torch.zeros_like(truth.dynamic_offsets[frames])
     with torch.no_grad():
         at_fit = true_surface_from(tpl, offsets, seq.fit_quats[frames], seq.fit_trans[frames], zero)
         at_true = true_surface_from(
-            tpl, offsets, seq.true_quats[frames], seq.true_trans[frames], zero
+            tpl, offsets, truth.true_quats[frames], truth.true_trans[frames], zero
         )
 
     def heights(surfaces):
@@ -227,10 +234,10 @@ def gap_decomposition(dataset, subject: str, motion: str, frames=None) -> dict[s
         heights(at_true),
         true_heights(dataset, subject, motion, frames),
     )
-    h_scan = seq.gt_heights[frames]
+    h_scan = scan_heights(dataset, subject, motion)[frames]
     found = body & ~missing_heights(h_true) & ~missing_heights(h_fit) & ~missing_heights(h_static)
     scan_ok = body & ~missing_heights(h_true) & ~missing_heights(h_scan)
-    dyn = seq.dynamic_offsets[frames]
+    dyn = truth.dynamic_offsets[frames]
     return {
         "total": 1e3 * float(h_true.abs()[found].mean()),
         "static": 1e3 * float(h_fit.abs()[found].mean()),
@@ -254,11 +261,12 @@ def static_history_effect(model, dataset, subject: str, split: str, every: int =
     T, diffs = model.history, []
     for clip in [c for c in dataset.splits[split] if c.subject == subject]:
         seq = dataset.sequence(subject, clip.motion)
+        scan_h = scan_heights(dataset, subject, clip.motion)
         for a in range(clip.start + T, clip.stop, every):
-            target = seq.gt_heights[a]
+            target = scan_h[a]
             ok = soft & (target > model.config.h_min + 1e-6)
             errs = []
-            for H in (seq.gt_heights[a - T : a], seq.gt_heights[a - 1 : a].expand(T, -1)):
+            for H in (scan_h[a - T : a], scan_h[a - 1 : a].expand(T, -1)):
                 with torch.no_grad():
                     pred = model.predict(
                         H, seq.fit_quats[a - T : a + 1], seq.fit_trans[a - T : a + 1]
@@ -384,18 +392,19 @@ def evaluate(
             jobs = tqdm(jobs, desc=f"{split} rollouts")
         for clip, a in jobs:
             seq = dataset.sequence(subject, clip.motion)
+            scan_h = scan_heights(dataset, subject, clip.motion)
             n_steps = min(steps[-1], clip.stop - a)
             frames = list(range(a, a + n_steps))
             h_true = true_heights(dataset, subject, clip.motion, frames)
-            h_scan = seq.gt_heights[frames]
+            h_scan = scan_h[frames]
             true_mesh = dataset.true_surface(subject, clip.motion)
             fit = dataset.fitted_body(subject, clip.motion)[0]
-            offsets = seq.dynamic_offsets[frames]
+            offsets = dataset.oracle(subject, clip.motion).dynamic_offsets[frames]
             reach = [k for k in steps if k <= n_steps]
             dyn["true surface"].append(dynamics_stats(h_true[:need], offsets[:need], soft, body))
             for name, p in zip(names, predictors, strict=True):
                 mesh_steps = reach if resolution is not None else ()
-                h, meshes = rollout_predictor(p, seq, a, n_steps, resolution, mesh_steps)
+                h, meshes = rollout_predictor(p, seq, scan_h, a, n_steps, resolution, mesh_steps)
                 dyn[name].append(dynamics_stats(h[:need], offsets[:need], soft, body))
                 for k in reach:
                     i, frame = k - 1, a + k - 1

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .geometry import check_shape
+from geometry3d import check_shape
 
 __all__ = [
     "SamplingConfig",

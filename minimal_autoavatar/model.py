@@ -20,7 +20,7 @@ beyond the shape parameters.
 
 A pose-only model (``variant="Pose"`` or ``"Pose+dPose"``, Table 1) takes ``H=None``.
 
-Two departures from the paper, switched on in the ``tutorial`` training config and off in
+Three departures from the paper, switched on in the ``tutorial`` training config and off in
 ``paper`` (`ModelConfig`):
 
 * ``predict_change``: the encoder returns one more channel, a per-vertex change dH, and the
@@ -32,6 +32,14 @@ Two departures from the paper, switched on in the ``tutorial`` training config a
   along the observer rays (`train.heights_loss`).
 * ``fill_holes``: missing heights (h_min, no crossing) of the history are filled from their
   neighbours (`encoding.fill_missing_heights`) before the encoder sees them.
+* ``feed_back_prior``: the heights fed back to the next step are the prior heights H_t + dH
+  (`AutoAvatar.next_heights`), not the observer search on the predicted SDF (the third arrow
+  above, which still measures the predicted surface). The decoder's prior is a smoothed
+  copy of the displaced template (`decoder.template_plane_distance` averages neighbouring
+  planes), so a surface read back and fed back loses detail at every step and the loss
+  compounds; the prior heights are what `train.prior_heights_loss` trains, one step at a
+  time, so the history keeps what the training saw. Measured on the shipped model in
+  notebook 05 and `benchmarks/ablation.py`.
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ import torch.nn as nn
 
 from data_synth.body import Template, pose_template
 from data_synth.skeleton import PARENTS
+from geometry3d import check_shape
 from minimal_autoavatar.decoder import DECODER_SIZES, DecoderConfig, DecoderDetails, SDFDecoder
 from minimal_autoavatar.encoding import (
     DynamicFeatureEncoder,
@@ -52,7 +61,6 @@ from minimal_autoavatar.encoding import (
     encoder_config,
     fill_missing_heights,
 )
-from minimal_autoavatar.geometry import check_shape
 from minimal_autoavatar.observer import H_MAX, H_MIN, signed_heights
 
 __all__ = [
@@ -83,6 +91,9 @@ class ModelConfig:
         prior sits at the last heights plus that change (module docstring; needs
         encoder.change_channel and decoder.template_prior). Not in the paper.
     fill_holes: fill the missing heights of the history before encoding. Not in the paper.
+    feed_back_prior: the autoregression feeds back the prior heights H_t + dH instead of the
+        heights measured on the predicted SDF (module docstring; needs predict_change and
+        an encoder that takes heights). Not in the paper.
     """
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -93,6 +104,7 @@ class ModelConfig:
     height_iters: int = 3
     predict_change: bool = False
     fill_holes: bool = False
+    feed_back_prior: bool = False
 
     def __post_init__(self):
         if self.encoder.feature_channels != self.decoder.feature_channels:
@@ -109,6 +121,11 @@ class ModelConfig:
             )
         if self.encoder.change_channel and not self.predict_change:
             raise ValueError("EncoderConfig.change_channel is only used with predict_change.")
+        if self.feed_back_prior and not (self.predict_change and self.encoder.with_heights):
+            raise ValueError(
+                "feed_back_prior feeds back the prior heights H_t + dH: it needs "
+                "predict_change=True and an encoder with heights (variant 'Ours')."
+            )
         if not self.h_min < 0 < self.h_max:
             raise ValueError(f"need h_min < 0 < h_max, got [{self.h_min}, {self.h_max}].")
 
@@ -139,12 +156,14 @@ def model_config(
     template_prior: bool = False,
     predict_change: bool = False,
     fill_holes: bool = False,
+    feed_back_prior: bool = False,
     **encoder_overrides,
 ) -> ModelConfig:
     """The ModelConfig of a Table 1 variant ("Pose", "Pose+dPose", "Ours") at a size
     ("paper" or "tutorial"). template_prior: the decoder learns the residual from the posed
     template (`decoder.template_plane_distance`; not in the paper). predict_change,
-    fill_holes: the departures of `ModelConfig` (predict_change implies template_prior).
+    fill_holes, feed_back_prior: the departures of `ModelConfig` (predict_change implies
+    template_prior; feed_back_prior applies to "Ours" only and is ignored for the others).
     ``encoder_overrides`` go to `encoding.encoder_config`."""
     if size not in DECODER_SIZES:
         raise ValueError(f"size must be one of {list(DECODER_SIZES)}, got {size!r}.")
@@ -155,6 +174,7 @@ def model_config(
         ),
         predict_change=predict_change,
         fill_holes=fill_holes,
+        feed_back_prior=feed_back_prior and variant == "Ours",
     )
 
 
@@ -274,6 +294,14 @@ class AutoAvatar(nn.Module):
                 prior = torch.where(self.frozen_mask, frozen.prior_heights.to(prior), prior)
         verts, normals = self.body(quats[..., -1, :, :], trans[..., -1, :])
         return Prediction(self.decoder, Z, verts, normals, self.knn_idx, prior)
+
+    def next_heights(self, prediction: Prediction) -> torch.Tensor:
+        """H_{t+1} (..., V), metres, detached, as the next step's history takes it: the
+        observer-point search on the predicted SDF (`heights_from_prediction`, the paper),
+        or the prior heights H_t + dH with ``ModelConfig.feed_back_prior``."""
+        if self.config.feed_back_prior:
+            return prediction.prior_heights.detach()
+        return self.heights_from_prediction(prediction)
 
     def heights_from_prediction(self, prediction: Prediction) -> torch.Tensor:
         """H_{t+1} (..., V), metres, detached: the observer-point search on the predicted SDF

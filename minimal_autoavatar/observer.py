@@ -39,7 +39,8 @@ in the autoregression carry no gradient (no backpropagation through time), as in
 authors' code.
 
 The ground-truth heights of stage-1 training come from the raw scan mesh instead, by ray
-casting (`signed_heights_from_mesh`), with the same rule for which crossing counts.
+casting (`signed_heights_from_mesh`), with the same rule for which crossing counts; they
+are computed once per dataset and cached (`targets`).
 """
 
 from __future__ import annotations
@@ -50,8 +51,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from minimal_autoavatar import raycast
-from minimal_autoavatar.geometry import check_shape
+from geometry3d import check_shape, raycast
 
 __all__ = [
     "H_MIN",
@@ -296,15 +296,16 @@ def signed_heights_from_mesh(
 
     mesh_verts: (P, 3) scan vertices, metres. mesh_faces: (F, 3) integer indices, wound
         counter-clockwise seen from outside (face normals point out of the body, the
-        convention of `geometry.vertex_normals`). numpy arrays or torch tensors.
+        convention of `geometry3d.vertex_normals`). numpy arrays or torch tensors.
     verts: (..., M, 3) observer points, metres. normals: (..., M, 3) unit normals, outwards.
     h_min, h_max: search range, metres.
     window: metres, how far beyond the first exit the exits of overlapping sheets are
         averaged; 0 keeps the first exit alone.
 
-    One ray per observer point starts at v + h_min n and runs along +n (`raycast.all_hits`:
-    trimesh's ray casting, with embree when embreex is installed), and every triangle it
-    crosses up to h_max - h_min + window along it is recorded.
+    One ray per observer point starts at v + h_min n and runs along +n
+    (`geometry3d.raycast.all_hits`: trimesh's ray casting, with embree when embreex is
+    installed), and every triangle it crosses up to h_max - h_min + window along it is
+    recorded.
     Which crossing counts is the rule of `signed_heights`: the ray's first hit must lie within
     h_max - h_min and leave the scan there (n . face normal > 0); otherwise, or with no hit,
     the height is h_min. A ray that passes through a hole of the scan finds no crossing and

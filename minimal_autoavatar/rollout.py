@@ -1,12 +1,13 @@
 """Autoregressive rollout (paper Sec. 3.4, inference): animate a body from poses alone.
 
 Given the fitted poses of a sequence and a start frame a, the model predicts frame a from
-the heights of frames a-T .. a-1, measures the heights of its own prediction, and goes on:
+the heights of frames a-T .. a-1, measures the heights of its own prediction, and goes on
+(the ``tutorial`` model feeds back its prior heights instead, ``ModelConfig.feed_back_prior``):
 
     H_{a-T..a-1} -> f_a -> H_a -> f_{a+1} -> H_{a+1} -> ...
 
 The first T heights come from the ground truth (the heights measured on the raw scans,
-``Sequence.gt_heights``), or, when there is none, from a pose-only model (``init_model``,
+`targets.scan_heights`), or, when there is none, from a pose-only model (``init_model``,
 Table 1's "Pose" or "Pose+dPose", which needs no heights): each of the first T frames is
 its prediction, measured by the same observer-point search.
 
@@ -28,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from minimal_autoavatar.geometry import check_shape
+from geometry3d import check_shape
 from minimal_autoavatar.meshing import extract_mesh
 from minimal_autoavatar.model import AutoAvatar, Prediction
 
@@ -47,7 +48,9 @@ class RolloutResult:
     """What `rollout` produced.
 
     frames: the predicted frame indices a, a+1, ... (into the pose arrays).
-    heights: (n, V) the heights of each predicted frame, metres.
+    heights: (n, V) the heights of each predicted frame's surface (the observer search on its
+        SDF), metres; the history fed back is these or, with ``ModelConfig.feed_back_prior``,
+        the prior heights.
     history: (T, V) the heights the rollout started from.
     meshes: (verts (M, 3), faces (K, 3)) per predicted frame, when meshes were requested.
     """
@@ -135,7 +138,7 @@ def rollout(
 
     quats: (F, 24, 4), trans: (F, 3): the fitted poses of the whole sequence.
     start: the first predicted frame a; T <= a and a + n_steps <= F.
-    history: (T, V) the heights of frames a-T .. a-1 (e.g. ``seq.gt_heights[a-T:a]``); or
+    history: (T, V) the heights of frames a-T .. a-1 (e.g. ``scan_heights(ds, s, m)[a-T:a]``); or
         None, and then ``init_model`` (pose-only) makes them.
     freeze: keep the features of FROZEN_PARTS at those of the first predicted frame.
     mesh_resolution: when given, a mesh per predicted frame at this resolution.
@@ -177,14 +180,17 @@ def rollout(
     heights = []
     for a in steps:
         pred, H = rollout_step(model, H, quats[a - T : a + 1], trans[a - T : a + 1], frozen)
+        measured = H[-1]  # the heights of the predicted surface
+        if model.config.feed_back_prior:  # the history takes the prior heights instead
+            H = torch.cat((H[:-1], model.next_heights(pred)[None]), dim=0)
         if freeze and frozen is None:
             frozen = pred.detach()
         result.frames.append(a)
-        heights.append(H[-1].cpu())
+        heights.append(measured.cpu())
         if mesh_resolution is not None:
             result.meshes.append(predicted_mesh(pred, mesh_resolution))
         if callback is not None:
-            callback(a, pred, H[-1])
+            callback(a, pred, measured)
     result.heights = torch.stack(heights)
     return result
 

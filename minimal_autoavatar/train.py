@@ -1,7 +1,7 @@
 """Staged training (paper Sec. 3.4): teacher forcing, then rollout.
 
 Stage 1 (teacher forcing): a step takes the ground-truth heights H_{t-T+1..t} (measured on
-the raw scans, ``Sequence.gt_heights``) and the fitted poses p_{t-T+1..t+1}, predicts the
+the raw scans, `targets.scan_heights`) and the fitted poses p_{t-T+1..t+1}, predicts the
 SDF of frame t+1 and is trained on that frame's raw scan with the IGR losses of Eq. (3).
 
 Stage 2 (rollout of 2): the first step as in stage 1; the second step is fed the heights of
@@ -18,12 +18,13 @@ learning rates of the paper for the ``paper`` config. Configurations (`CONFIGS`)
   CPU core; the shipped model (``minimal_autoavatar/models/tutorial.pt``). Trained with the
   paper's two stages and objective at this budget, the model lost to Hold (the last
   heights, reposed) and ignored its history, so it departs from the paper (each departure
-  is measured by ``benchmarks/ablation.py``): the model predicts the change of the heights
-  and fills the history's holes (`model.ModelConfig`), and it is trained on the heights
-  that the autoregression feeds back (`prior_heights_loss`, `heights_loss`) instead of
-  Eq. (3): stage 1 on the prior heights alone (no decoder: fast), stage 2 through the SDF,
-  stage 3 on its own 2-step rollouts, each at a learning rate that stays stable (at 1e-3
-  the change channel's tanh saturated and never recovered).
+  is measured by ``benchmarks/ablation.py``): the model predicts the change of the heights,
+  fills the history's holes and feeds back its prior heights (`model.ModelConfig`), and it
+  is trained on the heights that the autoregression feeds back (`prior_heights_loss`,
+  `heights_loss`) instead of Eq. (3), from histories corrupted by noise (`history_noise`,
+  HISTORY_NOISE): stage 1 on the prior heights alone (no decoder: fast), stage 2 through
+  the SDF, stage 3 on its own 2-step rollouts, each at a learning rate that stays stable
+  (at 1e-3 the change channel's tanh saturated and never recovered).
 * ``tutorial_pose``, ``tutorial_pose_dpose``: the pose-only baselines of Table 1, the same
   recipe, budget and data (their shipped files sit beside the tutorial model).
 * ``paper``: the paper's sizes, point counts, iterations and learning rates, on the
@@ -58,9 +59,9 @@ import torch
 from tqdm.auto import tqdm
 
 from data_synth.dataset import Dataset, Sequence
+from geometry3d import check_shape
 from minimal_autoavatar.decoder import DecoderConfig
 from minimal_autoavatar.encoding import EncoderConfig, missing_heights
-from minimal_autoavatar.geometry import check_shape
 from minimal_autoavatar.losses import (
     STAGE1,
     STAGE2,
@@ -71,6 +72,7 @@ from minimal_autoavatar.losses import (
     sample_points,
 )
 from minimal_autoavatar.model import AutoAvatar, ModelConfig, model_config
+from minimal_autoavatar.targets import scan_heights
 
 __all__ = [
     "StageConfig",
@@ -120,6 +122,13 @@ class StageConfig:
         2022): the trained steps then start from a history the model made itself, as in a
         rollout, at the cost of a forward pass and a heights search per unrolled step and
         no backward. Not in the paper; no effect on a pose-only model.
+    history_noise: sigma, metres: the ground-truth history heights are corrupted by a
+        random walk over its T frames, smooth over the body (`history_noise`), whose last
+        frame has standard deviation sigma, before a step predicts from them (the noise
+        injection of Sanchez-Gonzalez et al. 2020). The target is not moved, so the change
+        the model must predict includes undoing the noise of H_t: it learns to pull a
+        drifting history back, which a rollout needs. Not in the paper; 0 = off; no effect on
+        a pose-only model.
     """
 
     iterations: int
@@ -129,11 +138,17 @@ class StageConfig:
     losses: tuple[str, ...] = ("igr",)
     heights_weight: float = 1.0
     unroll: int = 0
+    history_noise: float = 0.0
 
     def __post_init__(self):
         if self.iterations < 0 or self.rollout < 1 or self.unroll < 0 or not self.lr > 0:
             raise ValueError(
                 f"StageConfig needs iterations >= 0, rollout >= 1 and lr > 0, got {self}."
+            )
+        if not 0 <= self.history_noise < 0.02:
+            raise ValueError(
+                f"StageConfig.history_noise is a standard deviation in metres, 0 (off) to "
+                f"0.02, got {self.history_noise}."
             )
         if not self.losses or any(x not in LOSSES for x in self.losses):
             raise ValueError(
@@ -184,19 +199,27 @@ _TINY_MODEL = ModelConfig(
     fill_holes=True,
 )
 _HEIGHTS = ("prior", "sdf")
+# metres: the std of the noise on the history of the tutorial recipe's training steps
+# (`history_noise`), about the error the rollout adds to its history per step
+HISTORY_NOISE = 0.0015
 
 
 def _tutorial(name: str, variant: str) -> TrainConfig:
     """The tutorial recipe for one Table 1 variant: the same budget and data for each."""
+    noise = HISTORY_NOISE
     return TrainConfig(
         name=name,
         dataset="tutorial",
         subject="B",
-        model=model_config(variant, "tutorial", predict_change=True, fill_holes=True),
+        model=model_config(
+            variant, "tutorial", predict_change=True, fill_holes=True, feed_back_prior=True
+        ),
         stages=(
-            StageConfig(1500, 3e-4, TUTORIAL_STAGE1, rollout=1, losses=("prior",)),
-            StageConfig(500, 1e-4, TUTORIAL_STAGE1, rollout=1, losses=_HEIGHTS),
-            StageConfig(300, 5e-5, TUTORIAL_STAGE2, rollout=2, losses=_HEIGHTS),
+            StageConfig(1500, 3e-4, TUTORIAL_STAGE1, losses=("prior",), history_noise=noise),
+            StageConfig(500, 1e-4, TUTORIAL_STAGE1, losses=_HEIGHTS, history_noise=noise),
+            StageConfig(
+                300, 5e-5, TUTORIAL_STAGE2, rollout=2, losses=_HEIGHTS, history_noise=noise
+            ),
         ),
         checkpoint_every=100,
     )
@@ -238,22 +261,25 @@ def get_config(name: str, **overrides) -> TrainConfig:
     return dataclasses.replace(CONFIGS[name], **overrides)
 
 
-_MODEL_FILES = ("geometry", "uv", "unet", "encoding", "decoder", "observer", "model")
+_MODEL_FILES = ("uv", "unet", "encoding", "decoder", "observer", "model")
 
 
 def code_version() -> str:
-    """The package version and a hash of the source files that define the network: a
-    checkpoint records it, and loading warns when the code has changed since."""
+    """The package version and a hash of the source files that define the network (these
+    modules and the rotations of `geometry3d`): a checkpoint records it, and loading warns
+    when the code has changed since."""
     from importlib.metadata import PackageNotFoundError, version
 
     try:
         v = version("minimal-autoavatar")
     except PackageNotFoundError:
         v = "unknown"
+    import geometry3d
+
     h = hashlib.sha256()
     here = Path(__file__).parent
-    for name in _MODEL_FILES:
-        h.update((here / f"{name}.py").read_bytes())
+    for path in [here / f"{name}.py" for name in _MODEL_FILES] + [Path(geometry3d.__file__)]:
+        h.update(path.read_bytes())
     return f"{v}+{h.hexdigest()[:12]}"
 
 
@@ -276,7 +302,8 @@ class Frames:
 
     A step predicting frame u needs heights u-T .. u-1 and poses u-T .. u inside the same
     clip; a rollout of r steps also needs frames u+1 .. u+r-1. `pairs(r)` lists the target
-    frames u for which all of that lies in a clip of the split.
+    frames u for which all of that lies in a clip of the split; `sequence(motion)` and
+    `heights(motion)` give the capture and its signed heights (`targets.scan_heights`).
     """
 
     def __init__(self, dataset: Dataset, subject: str, history: int, split: str = "train"):
@@ -287,6 +314,7 @@ class Frames:
         self.dataset, self.subject, self.history = dataset, subject, history
         self.clips = [c for c in dataset.splits[split] if c.subject == subject]
         self.sequences = {c.motion: dataset.sequence(subject, c.motion) for c in self.clips}
+        self.scan_heights = {c.motion: scan_heights(dataset, subject, c.motion) for c in self.clips}
 
     def pairs(self, rollout: int) -> list[tuple[str, int]]:
         out = target_frames(self.clips, self.history, rollout)
@@ -296,6 +324,9 @@ class Frames:
 
     def sequence(self, motion: str) -> Sequence:
         return self.sequences[motion]
+
+    def heights(self, motion: str) -> torch.Tensor:
+        return self.scan_heights[motion]
 
 
 HEIGHT_OFFSETS = (-0.005, 0.0, 0.005)  # metres along each observer ray, for heights_loss
@@ -319,7 +350,7 @@ def prior_heights_loss(pred, target: torch.Tensor, h_min: float, h_max: float) -
     """L_hp = mean |h_j - h*_j| of the prior heights over the vertices whose target was found.
 
     pred: a one-frame `model.Prediction` with prior heights (``ModelConfig.predict_change``).
-    target: (V,) the heights measured on the frame's raw scan (``Sequence.gt_heights``),
+    target: (V,) the heights measured on the frame's raw scan (`targets.scan_heights`),
     metres; those at h_min (no crossing: holes, silhouettes) or h_max are left out.
     Returns a scalar, metres. Trains the encoder's change dH directly; the decoder is not
     evaluated, so an iteration costs the encoder alone. Not in the paper.
@@ -355,15 +386,47 @@ def heights_loss(
     return (f - s).abs().mean()
 
 
+NOISE_SMOOTHING = 8  # neighbour-averaging sweeps that make `history_noise` smooth
+
+
+def history_noise(
+    H: torch.Tensor, faces: torch.Tensor, sigma: float, h_min: float, generator: torch.Generator
+) -> torch.Tensor:
+    """H plus a random walk over its frames, smooth over the body (training noise).
+
+    H: (T, M) history heights, metres. faces: (F, 3) the template's triangles. sigma: the
+    standard deviation of the noise on the last frame, metres. Each frame adds an
+    independent increment of std sigma / sqrt(T) to the walk, so the derivatives are noisy
+    too, not only the levels; each increment is white noise averaged NOISE_SMOOTHING times
+    over the mesh neighbours (a blob a few edges wide, like a drift of the read-back
+    heights, not a per-vertex speckle the encoder's UV grid would blur away) and rescaled.
+    The missing heights (h_min) stay missing. Returns (T, M).
+    """
+    T, M = H.shape
+    e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).to(H.device)
+    src, dst = torch.cat((e[:, 0], e[:, 1])), torch.cat((e[:, 1], e[:, 0]))
+    deg = torch.zeros(M, dtype=H.dtype, device=H.device).index_add_(
+        0, dst, torch.ones_like(dst, dtype=H.dtype)
+    )
+    x = torch.randn(T, M, generator=generator).to(H)
+    for _ in range(NOISE_SMOOTHING):
+        x = 0.5 * x + 0.5 * torch.zeros_like(x).index_add_(1, dst, x[:, src]) / deg.clamp_min(1)
+    x = x / x.std(dim=1, keepdim=True).clamp_min(1e-12) * (sigma / math.sqrt(T))
+    noisy = H + x.cumsum(dim=0)
+    return torch.where(missing_heights(H, h_min), H, noisy)
+
+
 def training_step(
     model: AutoAvatar,
     seq: Sequence,
+    scan_h: torch.Tensor,
     u: int,
     stage: StageConfig,
     generator: torch.Generator,
 ) -> dict[str, torch.Tensor]:
     """The losses of one iteration: ``stage.rollout`` steps from target frame u of ``seq``
-    (after ``stage.unroll`` steps without a loss, from frame u on).
+    (after ``stage.unroll`` steps without a loss, from frame u on). scan_h: (N, V) the
+    sequence's heights on the raw scans (the history of the first step, and the targets).
 
     Step s predicts frame u + s from heights that are ground truth for s = 0 and, for later
     steps, end with the model's own detached predictions; the loss terms are averaged over
@@ -373,12 +436,14 @@ def training_step(
     T = model.history
     device = model.knn_idx.device
     c = model.config
-    H = seq.gt_heights[u - T : u].to(device) if model.uses_heights else None
+    H = scan_h[u - T : u].to(device) if model.uses_heights else None
+    if H is not None and stage.history_noise > 0:
+        H = history_noise(H, model.faces, stage.history_noise, c.h_min, generator)
     if H is not None:  # the pushforward: the history rolled on by the model itself
         for a in range(u, u + stage.unroll):
             with torch.no_grad():
                 q, t = seq.fit_quats[a - T : a + 1], seq.fit_trans[a - T : a + 1]
-                h = model.heights_from_prediction(model.predict(H, q, t))
+                h = model.next_heights(model.predict(H, q, t))
             H = torch.cat((H[1:], h[None]), dim=0)
     u = u + stage.unroll
     per_step = []
@@ -396,7 +461,7 @@ def training_step(
                 generator,
             )
             terms.update(igr_losses(pred, samples))
-        target = seq.gt_heights[a].to(device)
+        target = scan_h[a].to(device)
         if "prior" in stage.losses:
             terms["L_hp"] = prior_heights_loss(pred, target, c.h_min, c.h_max)
         if "sdf" in stage.losses:
@@ -404,7 +469,7 @@ def training_step(
         terms["total"] = terms["total"] + stage.heights_weight * (terms["L_hp"] + terms["L_hs"])
         per_step.append(terms)
         if s + 1 < stage.rollout and H is not None:
-            H = torch.cat((H[1:], model.heights_from_prediction(pred)[None]), dim=0)
+            H = torch.cat((H[1:], model.next_heights(pred)[None]), dim=0)
     return {k: sum(d[k] for d in per_step) / len(per_step) for k in per_step[0]}
 
 
@@ -434,12 +499,12 @@ def monitor_heights(model: AutoAvatar, dataset: Dataset, subject: str) -> dict[s
         picks = [pairs[i * len(pairs) // MONITOR_FRAMES] for i in range(MONITOR_FRAMES)]
         errs = []
         for motion, u in picks:
-            seq = dataset.sequence(subject, motion)
-            H = seq.gt_heights[u - T : u] if model.uses_heights else None
+            seq, scan_h = dataset.sequence(subject, motion), scan_heights(dataset, subject, motion)
+            H = scan_h[u - T : u] if model.uses_heights else None
             with torch.no_grad():
                 pred = model.predict(H, seq.fit_quats[u - T : u + 1], seq.fit_trans[u - T : u + 1])
                 h = model.heights_from_prediction(pred).cpu()
-            target = seq.gt_heights[u]
+            target = scan_h[u]
             ok = body.cpu() & ~missing_heights(target, model.config.h_min)
             errs.append(float((h - target).abs()[ok].mean()))
         out[split] = 1e3 * sum(errs) / len(errs)
@@ -677,7 +742,9 @@ def train(
                 t0 = time.perf_counter()
                 pick = int(torch.randint(len(pairs), (1,), generator=generator))
                 motion, u = pairs[pick]
-                terms = training_step(model, frames.sequence(motion), u, stage, generator)
+                terms = training_step(
+                    model, frames.sequence(motion), frames.heights(motion), u, stage, generator
+                )
                 optimizer.zero_grad(set_to_none=True)
                 terms["total"].backward()
                 optimizer.step()

@@ -21,7 +21,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from minimal_autoavatar.geometry import check_shape
+from geometry3d import check_shape
 
 __all__ = ["UNetConfig", "ResBlock", "UNet"]
 

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from minimal_autoavatar.geometry import check_shape
+from geometry3d import check_shape
 
 __all__ = ["barycentric", "texel_centres", "UVRasterizer"]
 

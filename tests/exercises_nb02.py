@@ -7,8 +7,8 @@ import math
 
 import torch
 
+from geometry3d import quat_conjugate, quat_mul, quat_normalize
 from minimal_autoavatar.encoding import G_ALPHA, G_BETA, g_transform, pose_derivatives
-from minimal_autoavatar.geometry import quat_conjugate, quat_mul, quat_normalize
 from minimal_autoavatar.uv import barycentric
 
 

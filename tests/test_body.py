@@ -13,7 +13,7 @@ from data_synth import body
 from data_synth.body import PART_NAMES, SOFT_REGIONS, build_template, pose_template
 from data_synth.skeleton import JOINT_INDEX, NUM_JOINTS
 from data_synth.subjects import SUBJECTS, Subject, get_subject, personal_offsets
-from minimal_autoavatar.geometry import quat_from_axis_angle, quat_identity
+from geometry3d import quat_from_axis_angle, quat_identity
 
 
 @pytest.fixture(scope="module")

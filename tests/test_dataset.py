@@ -31,15 +31,18 @@ def test_manifest_records_everything(built):
     assert manifest["format_version"] == D.FORMAT_VERSION
     assert manifest["config"] == cfg.to_json() and manifest["seed"] == cfg.seed
     assert manifest["generator"] == D.generator_version()
-    assert len(manifest["files"]) == len(cfg.subjects) * len(cfg.motions)
+    assert len(manifest["files"]) == 2 * len(cfg.subjects) * len(cfg.motions)  # capture, oracle
     assert D.verify("tiny", built) == []
 
 
 def test_same_seed_gives_byte_identical_files(built, tmp_path):
     manifest = json.loads((built / "tiny" / "manifest.json").read_text())
     cfg = D.get_config("tiny")
-    D._write_npz(tmp_path / "again.npz", D.generate_sequence(cfg, "B", "jumping_jacks"))
-    assert D._sha256(tmp_path / "again.npz") == manifest["files"]["B/jumping_jacks.npz"]["sha256"]
+    arrays = D.generate_sequence(cfg, "B", "jumping_jacks")
+    files = D.sequence_files("B", "jumping_jacks")
+    for kind, rel in zip(("capture", "oracle"), files, strict=True):
+        D._write_npz(tmp_path / "again.npz", arrays[kind])
+        assert D._sha256(tmp_path / "again.npz") == manifest["files"][rel]["sha256"]
 
 
 def _copy(built, tmp_path):
@@ -92,10 +95,38 @@ def test_interrupted_build_leaves_no_manifest(built, tmp_path, monkeypatch):
 
 def test_missing_dataset_is_built_on_first_use(built, tmp_path, capsys):
     root = _copy(built, tmp_path)
-    (root / "tiny" / "B" / "chicken_wings.npz").unlink()
+    (root / "tiny" / "manifest.json").unlink()
     ds = D.Dataset("tiny", root)
     assert "building it now" in capsys.readouterr().out
     assert D.verify("tiny", root) == [] and ds.sequence("B", "chicken_wings").n_frames == 36
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "delete"])
+def test_a_broken_file_is_named_and_only_its_sequence_rebuilt(
+    built, tmp_path, capsys, monkeypatch, damage
+):
+    root = _copy(built, tmp_path)
+    folder = root / "tiny"
+    broken = folder / "B" / "chicken_wings.oracle.npz"
+    before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.rglob("*.npz")}
+    data = broken.read_bytes()
+    if damage == "truncate":
+        broken.write_bytes(data[:-100])
+    elif damage == "flip":
+        broken.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    else:
+        broken.unlink()
+    calls, build = [], D.build
+    monkeypatch.setattr(D, "build", lambda *a, **k: calls.append(k.get("only")) or build(*a, **k))
+    D.Dataset("tiny", root)
+    out = capsys.readouterr().out
+    assert "B/chicken_wings.oracle.npz" in out and "rebuilding B/chicken_wings only" in out
+    assert calls == [[("B", "chicken_wings")]]
+    assert D.verify("tiny", root) == []
+    for p, (data, mtime) in before.items():
+        assert p.read_bytes() == data  # the same bytes again, the repaired ones included
+        if p.parent.name != "B" or not p.name.startswith("chicken_wings"):
+            assert p.stat().st_mtime_ns == mtime  # untouched
 
 
 def test_splits_follow_the_paper():
@@ -123,16 +154,19 @@ def test_sequence_contents(built):
     ds = D.Dataset("tiny", built)
     seq = ds.sequence("A", "jumping_jacks")
     n, v = ds.config.n_frames, ds.template("A").num_verts
-    assert seq.fit_quats.shape == (n, 24, 4) and seq.gt_heights.shape == (n, v)
+    assert seq.fit_quats.shape == (n, 24, 4) and seq.fit_trans.shape == (n, 3)
     assert seq.scan_points.shape == (n, ds.config.n_surface_samples, 3)
     assert torch.allclose(seq.scan_normals.norm(dim=-1), torch.ones(()), atol=2e-3)
+    # what a capture gives holds nothing of the truth, and nothing of a method
+    fields = {f.name for f in dataclasses.fields(D.Sequence)}
+    assert fields == {"subject", "motion", "fit_quats", "fit_trans", "scan_points",
+                      "scan_normals", "n_scan_points"}  # fmt: skip
+    truth = ds.oracle("A", "jumping_jacks")
+    assert truth.true_quats.shape == (n, 24, 4) and truth.dynamic_offsets.shape == (n, v)
     # models see fitted poses, which differ from the true ones by a few degrees
-    dot = (seq.fit_quats * seq.true_quats).sum(-1).abs().clamp(max=1)
+    dot = (seq.fit_quats * truth.true_quats).sum(-1).abs().clamp(max=1)
     err_deg = torch.rad2deg(2 * torch.acos(dot))
     assert 0.5 < err_deg.mean() < 8.0
-    h = seq.gt_heights
-    assert h.min() >= D.H_MIN - 1e-6 and h.max() <= D.H_MAX + 1e-6
-    assert (h > D.H_MIN + 1e-4).float().mean() > 0.6  # most rays find the scan
     true = ds.true_surface("A", "jumping_jacks")
     assert true.shape == (n, v, 3) and torch.isfinite(true).all()
 
@@ -158,6 +192,8 @@ def test_unknown_names_are_explained(built):
     ds = D.Dataset("tiny", built)
     with pytest.raises(ValueError, match="subjects"):
         ds.sequence("Z", "jumping_jacks")
+    with pytest.raises(ValueError, match="motions"):
+        ds.oracle("A", "moonwalk")
     with pytest.raises(ValueError, match="preset must be one of"):
         D.get_config("huge")
 
@@ -203,17 +239,43 @@ def test_manifest_hash_names_the_data_not_the_code(built, tmp_path):
 
 # ------------------------------------------- the generator's speed-ups change no byte
 # The sha256 of the tiny preset's files as the generator wrote them before it was made
-# faster. A trained model is tied to its dataset's bytes (`manifest_hash`): a change of
-# data_synth that moves one bit of the data must fail here, not in a retrained model.
+# faster (when the files were split into capture and oracle, every array was checked equal
+# to the one-file format's). A trained model is tied to its dataset's bytes
+# (`manifest_hash`): a change of data_synth that moves one bit of the data must fail here,
+# not in a retrained model.
 TINY_SHA256 = {
-    "A/chicken_wings.npz": "4464ea3a7b224fb14de3eb47d1b204b2303386ee994eb6a630c7493800f57964",
-    "A/jumping_jacks.npz": "abaf6a0988d4ca6816f8f990f964a6f6e81bbb89c753012abc080f45503a690f",
-    "A/one_leg_jump.npz": "da64781bbb3c141f1221bdf9f5fd6e929138705faacbbbf9e0c9a5ae659a65a5",
-    "A/running_on_spot.npz": "523ae2aec5759f190a3a25f0c922bce31ec83af1ca0222cf4e6d375da5467614",
-    "B/chicken_wings.npz": "2f7d3febb6aabcd7288921a3e4b20635a6cb60262fcc9744e89aa558e0e80fca",
-    "B/jumping_jacks.npz": "4b3ddf439f6f5ab622b249192a860e916e697b069ba05024010f8d143e538d09",
-    "B/one_leg_jump.npz": "a77f740a6ea63629b9e55c05e6cf841f4ae74ea8d115ce45482026235b1bb741",
-    "B/running_on_spot.npz": "63a3ea77293244f9ea734c1a3c13e9ad69429c89380c357641b93827a8fffd62",
+    "A/chicken_wings.npz": "20048cdf432b8db1cfc5f38b6b37a5e7f8c8119c2f9b8c2d95519207531cb9c0",
+    "A/chicken_wings.oracle.npz": (
+        "8a918faac98a2b944de1d81baceabf5e9b97cf206fc5d1e4afa9fe688c3ace0b"
+    ),
+    "A/jumping_jacks.npz": "d49623ab6eb1cbcf7fe3464e1c42de4e069c13f2946d75efbec194ada7c91a8e",
+    "A/jumping_jacks.oracle.npz": (
+        "1c26bcaeb828102560ccb1bd88fbb7012eeb10d982eb9e6375e62c015406d69d"
+    ),
+    "A/one_leg_jump.npz": "bd4cefcac95964c9a1f3fccd21e66295198f4bab4f7a1a7711651d0f5e366a47",
+    "A/one_leg_jump.oracle.npz": (
+        "db572a0cfee79de3ada61115fe77ab658fbd8af11a22250520c31c5b96c62639"
+    ),
+    "A/running_on_spot.npz": "328066bcee8e7cce5bd3d05e59ca7a664c7715b9c53e055e1767511e84656bb2",
+    "A/running_on_spot.oracle.npz": (
+        "2ccfcaa2f15a743a73a69e6804502901c0504706d348313f39d412baa6ac4cd5"
+    ),
+    "B/chicken_wings.npz": "807166af6563fa8a56eaeffd018d1638a43421d84c4fd7615087d71c1e03b927",
+    "B/chicken_wings.oracle.npz": (
+        "a1ad94b93f484c72e61bb5d2e953f66d1224798b7648f9ea31c2bfcbc0ec7e5d"
+    ),
+    "B/jumping_jacks.npz": "3ada27f776a40263de954755edb98fba31839eb99b748079bc019f6e72c966a0",
+    "B/jumping_jacks.oracle.npz": (
+        "bcacad9592089e424551771c0abec9dfad35a63654940b0369a12b5747eafe6c"
+    ),
+    "B/one_leg_jump.npz": "951a63dbbb9a088831e00952149e41dac7a7227352bd824b3af8b1ff8d1ebfe2",
+    "B/one_leg_jump.oracle.npz": (
+        "edba6106540730ba0c4f1a82bc4aa3f0ee5027f2dc96f7f37b3abc9658a0ce04"
+    ),
+    "B/running_on_spot.npz": "28d88d26088186a1c002190e1366a08ced9af4d6a54efff0752df6a76467b887",
+    "B/running_on_spot.oracle.npz": (
+        "4fbf720e02d531a811e073e7894b4f05617c46fe3821b472291a54985c3027ea"
+    ),
 }
 
 
@@ -230,7 +292,7 @@ def test_worker_processes_write_the_same_bytes(tmp_path, monkeypatch):
     one = D.build("tiny", tmp_path / "one", quiet=True, workers=1)
     two = D.build("tiny", tmp_path / "two", quiet=True, workers=2)  # shares the templates
     files = [json.loads((f / "manifest.json").read_text())["files"] for f in (one, two)]
-    assert files[0] == files[1] and len(files[0]) == 4
+    assert files[0] == files[1] and len(files[0]) == 8  # 4 sequences, capture + oracle
 
 
 def test_workers_start_with_one_blas_thread(monkeypatch):
@@ -249,8 +311,10 @@ def test_a_sequence_can_be_given_its_template():
     config = dataclasses.replace(D.get_config("tiny"), n_frames=20)
     given = D.generate_sequence(config, "A", "jumping_jacks", template=build_template("A", "tiny"))
     built_here = D.generate_sequence(config, "A", "jumping_jacks")
-    assert given.keys() == built_here.keys()
-    assert all(np.array_equal(given[k], built_here[k]) for k in given)
+    assert given.keys() == built_here.keys() == {"capture", "oracle"}
+    for kind in given:
+        assert given[kind].keys() == built_here[kind].keys()
+        assert all(np.array_equal(given[kind][k], built_here[kind][k]) for k in given[kind])
     with pytest.raises(ValueError, match="template is 'B'"):
         D.generate_sequence(config, "A", "jumping_jacks", template=build_template("B", "tiny"))
 
@@ -304,7 +368,7 @@ def test_uv_packing_is_the_reference_one():
 
 def test_forward_kinematics_rotates_exactly_as_quat_rotate():
     from data_synth.skeleton import _rotate
-    from minimal_autoavatar.geometry import quat_normalize, quat_rotate
+    from geometry3d import quat_normalize, quat_rotate
 
     gen = torch.Generator().manual_seed(0)
     for dtype in (torch.float32, torch.float64):

@@ -11,6 +11,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from data_synth.body import build_template, pose_template
+from geometry3d import quat_from_axis_angle, quat_rotate
 from minimal_autoavatar.decoder import (
     DECODER_SIZES,
     DecoderConfig,
@@ -21,7 +22,6 @@ from minimal_autoavatar.decoder import (
     template_plane_distance,
     weighted_pooling,
 )
-from minimal_autoavatar.geometry import quat_from_axis_angle, quat_rotate
 
 SMALL = DecoderConfig(feature_channels=8, k=6, hidden=16, pos_freqs=2)
 

@@ -9,6 +9,13 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from data_synth.skeleton import JOINT_INDEX, NUM_JOINTS, PARENTS
+from geometry3d import (
+    quat_conjugate,
+    quat_identity,
+    quat_mul,
+    quat_normalize,
+    quat_rotate,
+)
 from minimal_autoavatar.encoding import (
     G_BETA,
     HEIGHT_SCALE,
@@ -24,13 +31,6 @@ from minimal_autoavatar.encoding import (
     root_velocity,
     vertex_input_channels,
     vertex_inputs,
-)
-from minimal_autoavatar.geometry import (
-    quat_conjugate,
-    quat_identity,
-    quat_mul,
-    quat_normalize,
-    quat_rotate,
 )
 
 J = NUM_JOINTS

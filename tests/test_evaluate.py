@@ -20,6 +20,7 @@ from minimal_autoavatar.evaluate import (
 )
 from minimal_autoavatar.metrics import scan_to_mesh_distance
 from minimal_autoavatar.model import FROZEN_PARTS
+from minimal_autoavatar.targets import scan_heights
 
 
 @pytest.fixture(scope="module")
@@ -52,13 +53,14 @@ def test_reference_predictors(tiny):
     seq = tiny.sequence("B", "one_leg_jump")
     a, n = 12, 4
     hold = Reference("hold", tpl)
-    h, meshes = rollout_predictor(hold, seq, a, n, None, mesh_steps=(1, 3))
-    want = fill_missing_heights(seq.gt_heights[a - 1], tpl.faces)
+    scan_h = scan_heights(tiny, "B", "one_leg_jump")
+    h, meshes = rollout_predictor(hold, seq, scan_h, a, n, None, mesh_steps=(1, 3))
+    want = fill_missing_heights(scan_h[a - 1], tpl.faces)
     assert torch.equal(h, want.expand(n, -1)) and not missing_heights(h).any()
     v, f = meshes[3]
     verts, normals = pose_template(tpl, seq.fit_quats[a + 2], seq.fit_trans[a + 2])
     torch.testing.assert_close(torch.as_tensor(v), verts + want[:, None] * normals)
-    h0, m0 = rollout_predictor(Reference("template", tpl), seq, a, n, None, mesh_steps=(2,))
+    h0, m0 = rollout_predictor(Reference("template", tpl), seq, scan_h, a, n, None, mesh_steps=(2,))
     assert torch.equal(h0, torch.zeros_like(h0))
     v0, _ = m0[2]
     posed = pose_template(tpl, seq.fit_quats[a + 1], seq.fit_trans[a + 1])[0]

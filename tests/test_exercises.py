@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
+import geometry3d as geometry
 import minimal_autoavatar.exercises as ex
-from minimal_autoavatar import geometry
 
 
 def _quat_mul_swapped(a, b):  # b * a: the rotations applied in the wrong order

@@ -7,13 +7,13 @@ import torch
 
 from data_synth.body import build_template
 from data_synth.skeleton import PARENTS
+from geometry3d import quat_from_axis_angle
 from minimal_autoavatar.encoding import (
     ENCODER_VARIANTS,
     DynamicFeatureEncoder,
     encoder_config,
     vertex_input_channels,
 )
-from minimal_autoavatar.geometry import quat_from_axis_angle
 
 SMALL = dict(uv_resolution=32, unet_depth=2, unet_width=4, feature_channels=6)
 

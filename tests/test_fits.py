@@ -11,7 +11,7 @@ import torch
 from data_synth.fits import fit_poses, smooth_noise
 from data_synth.motions import make_motion
 from data_synth.skeleton import global_rotations
-from minimal_autoavatar.geometry import quat_conjugate, quat_mul, quat_to_axis_angle
+from geometry3d import quat_conjugate, quat_mul, quat_to_axis_angle
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
+import geometry3d as G
 from data_synth.skeleton import NUM_JOINTS, PARENTS, forward_kinematics
-from minimal_autoavatar import geometry as G
 
 
 @pytest.fixture

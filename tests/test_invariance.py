@@ -15,8 +15,8 @@ import torch
 
 from data_synth.body import build_template, pose_template
 from data_synth.motions import make_motion
+from geometry3d import quat_from_axis_angle, quat_mul, quat_rotate
 from minimal_autoavatar.encoding import pose_features, to_root_frame
-from minimal_autoavatar.geometry import quat_from_axis_angle, quat_mul, quat_rotate
 from minimal_autoavatar.model import AutoAvatar, model_config
 
 T = 3

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from data_synth.motions import MOTION_NAMES, make_motion
-from minimal_autoavatar.geometry import quat_conjugate, quat_mul, quat_to_axis_angle
+from geometry3d import quat_conjugate, quat_mul, quat_to_axis_angle
 
 DFAUST_NAMES = (
     "chicken_wings",

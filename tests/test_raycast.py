@@ -9,7 +9,7 @@ import trimesh
 from data_synth.body import build_template, pose_template
 from data_synth.motions import make_motion
 from data_synth.scanner import ScannerConfig, scan_mesh
-from minimal_autoavatar import raycast
+from geometry3d import raycast
 
 needs_embree = pytest.mark.skipif(not raycast._use_embree(), reason="embreex is not installed")
 

@@ -17,11 +17,17 @@ from minimal_autoavatar import metrics as M
 from minimal_autoavatar import train as TR
 from minimal_autoavatar.model import FROZEN_PARTS, AutoAvatar
 from minimal_autoavatar.rollout import initial_heights, rollout, write_rollout
+from minimal_autoavatar.targets import scan_heights
 
 
 @pytest.fixture(scope="module")
 def tiny(tiny_dataset):
     return tiny_dataset
+
+
+def JJ(ds):
+    """The signed heights of B/jumping_jacks on its raw scans."""
+    return scan_heights(ds, "B", "jumping_jacks")
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +38,7 @@ def model(tiny_model):
 def test_a_300_frame_rollout_stays_finite_and_in_range(model, tiny):
     mot = make_motion("jumping_jacks", 303, seed=3)
     quats, trans = fit_poses(mot.local_quats, mot.root_trans, np.random.default_rng(0))
-    seq = tiny.sequence("B", "jumping_jacks")
-    h0 = seq.gt_heights[:3]
+    h0 = JJ(tiny)[:3]
     res = rollout(model, quats.float(), trans.float(), 3, 300, history=h0)
     c = model.config
     assert res.heights.shape == (300, model.template.num_verts) and res.frames == list(
@@ -48,14 +53,14 @@ def test_a_300_frame_rollout_stays_finite_and_in_range(model, tiny):
 def test_frozen_parts_keep_the_first_frames_features(model, tiny):
     seq = tiny.sequence("B", "jumping_jacks")
     Zs = []
-    rollout(model, seq.fit_quats, seq.fit_trans, 5, 4, history=seq.gt_heights[2:5],
+    rollout(model, seq.fit_quats, seq.fit_trans, 5, 4, history=JJ(tiny)[2:5],
             callback=lambda a, pred, h: Zs.append(pred.Z))  # fmt: skip
     mask = model.template.part_mask(*FROZEN_PARTS)
     for Z in Zs[1:]:
         assert torch.equal(Z[mask], Zs[0][mask])
         assert not torch.equal(Z[~mask], Zs[0][~mask])
     Zs.clear()
-    rollout(model, seq.fit_quats, seq.fit_trans, 5, 3, history=seq.gt_heights[2:5], freeze=False,
+    rollout(model, seq.fit_quats, seq.fit_trans, 5, 3, history=JJ(tiny)[2:5], freeze=False,
             callback=lambda a, pred, h: Zs.append(pred.Z))  # fmt: skip
     assert not torch.equal(Zs[2][mask], Zs[0][mask])
 
@@ -82,18 +87,18 @@ def test_pose_only_model_makes_the_initial_history(model, tiny):
 
 def test_rollout_errors(model, tiny):
     seq = tiny.sequence("B", "jumping_jacks")
-    h = seq.gt_heights[:3]
+    h = JJ(tiny)[:3]
     with pytest.raises(ValueError, match="start"):
         rollout(model, seq.fit_quats, seq.fit_trans, 2, 2, history=h)
     with pytest.raises(ValueError, match="n_steps"):
         rollout(model, seq.fit_quats, seq.fit_trans, 3, 100, history=h)
     with pytest.raises(ValueError, match="history must hold T = 3"):
-        rollout(model, seq.fit_quats, seq.fit_trans, 3, 2, history=seq.gt_heights[:2])
+        rollout(model, seq.fit_quats, seq.fit_trans, 3, 2, history=JJ(tiny)[:2])
 
 
 def test_meshes_ply_and_animation(model, tiny, tmp_path):
     seq = tiny.sequence("B", "jumping_jacks")
-    res = rollout(model, seq.fit_quats, seq.fit_trans, 10, 3, history=seq.gt_heights[7:10],
+    res = rollout(model, seq.fit_quats, seq.fit_trans, 10, 3, history=JJ(tiny)[7:10],
                   mesh_resolution=32)  # fmt: skip
     assert len(res.meshes) == 3
     truth = tiny.true_surface("B", "jumping_jacks")[10:13].numpy()
@@ -128,3 +133,35 @@ def test_scan_points_near_body_and_starts():
     assert M.rollout_starts(60, 120, 8) == [80, 100]
     assert M.rollout_starts(0, 120, 8) == [20, 40, 60, 80, 100]
     assert M.rollout_starts(0, 30, 16) == []
+
+
+def test_feed_back_prior_puts_the_prior_heights_in_the_history(model, tiny, monkeypatch):
+    """ModelConfig.feed_back_prior: the rollout reports the heights measured on each predicted
+    surface but feeds back the prior heights H_t + dH; with it off, the measured ones."""
+    fb = AutoAvatar(dataclasses.replace(model.config, feed_back_prior=True), tiny.template("B"))
+    fb.load_state_dict(model.state_dict())
+    fb.eval()
+    seq = tiny.sequence("B", "jumping_jacks")
+    for m in (model, fb):
+        fed, priors = [], []
+        real = m.predict
+
+        def spy(H, q, t, frozen=None, real=real, fed=fed, priors=priors):
+            fed.append(H.clone())
+            pred = real(H, q, t, frozen)
+            priors.append(pred.prior_heights.detach())
+            return pred
+
+        monkeypatch.setattr(m, "predict", spy)
+        res = rollout(m, seq.fit_quats, seq.fit_trans, 5, 3, history=JJ(tiny)[2:5])
+        monkeypatch.undo()
+        with torch.no_grad():
+            first = real(fed[0], seq.fit_quats[2:6], seq.fit_trans[2:6])
+            measured = m.heights_from_prediction(first)
+        assert torch.equal(res.heights[0], measured)  # reported: the surface's heights
+        want = priors[0] if m is fb else res.heights[0]
+        torch.testing.assert_close(fed[1][-1], want)  # fed back: the prior, or the surface
+    assert not torch.allclose(priors[0], res.heights[0], atol=1e-4)  # the check can fail
+    with pytest.raises(ValueError, match="feed_back_prior"):
+        pose_only = dataclasses.replace(model.config.encoder, with_heights=False)
+        dataclasses.replace(model.config, encoder=pose_only, feed_back_prior=True)

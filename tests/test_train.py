@@ -11,6 +11,7 @@ import torch
 from data_synth.dataset import Dataset
 from minimal_autoavatar import train as TR
 from minimal_autoavatar.model import AutoAvatar
+from minimal_autoavatar.targets import scan_heights
 
 
 @pytest.fixture(scope="module")
@@ -81,11 +82,12 @@ def test_second_rollout_step_is_fed_the_models_own_detached_heights(tiny, monkey
     seq = tiny.sequence("B", "jumping_jacks")
     fed, own = _spy(model, monkeypatch)
     u = 10
-    terms = TR.training_step(model, seq, u, cfg.stages[1], torch.Generator().manual_seed(0))
+    scan_h = scan_heights(tiny, "B", "jumping_jacks")
+    terms = TR.training_step(model, seq, scan_h, u, cfg.stages[1], torch.Generator().manual_seed(0))
     assert len(fed) == 2 and len(own) == 1
     (H1, _), (H2, _) = fed
-    torch.testing.assert_close(H1, seq.gt_heights[u - 3 : u])  # step 1: ground truth
-    torch.testing.assert_close(H2[:2], seq.gt_heights[u - 2 : u])  # step 2: shifted ...
+    torch.testing.assert_close(H1, scan_h[u - 3 : u])  # step 1: ground truth
+    torch.testing.assert_close(H2[:2], scan_h[u - 2 : u])  # step 2: shifted ...
     torch.testing.assert_close(H2[2], own[0])  # ... and the model's own prediction
     assert not H2.requires_grad
     assert set(terms) == set(TR.LOSS_NAMES) and terms["total"].requires_grad
@@ -169,10 +171,11 @@ def test_unrolled_steps_feed_the_trained_step_the_models_own_history(tiny, monke
     fed, own = _spy(model, monkeypatch)
     stage = dataclasses.replace(cfg.stages[1], rollout=1, unroll=3)
     u = 10
-    terms = TR.training_step(model, seq, u, stage, torch.Generator().manual_seed(0))
+    scan_h = scan_heights(tiny, "B", "jumping_jacks")
+    terms = TR.training_step(model, seq, scan_h, u, stage, torch.Generator().manual_seed(0))
     assert len(fed) == 4 and len(own) == 3
     assert [g for _, g in fed] == [False, False, False, True]  # no graph for unrolled steps
-    torch.testing.assert_close(fed[0][0], seq.gt_heights[u - 3 : u])
+    torch.testing.assert_close(fed[0][0], scan_h[u - 3 : u])
     torch.testing.assert_close(fed[3][0], torch.stack(own))  # all three rows its own
     assert terms["total"].requires_grad
     assert len(TR.Frames(tiny, "B", 3).pairs(stage.unroll + stage.rollout)) < len(
@@ -180,3 +183,56 @@ def test_unrolled_steps_feed_the_trained_step_the_models_own_history(tiny, monke
     )
     with pytest.raises(ValueError, match="StageConfig"):
         dataclasses.replace(stage, unroll=-1)
+
+
+def test_history_noise_is_a_smooth_random_walk_that_keeps_holes(tiny):
+    tpl = tiny.template("B")
+    h_min = -0.02
+    H = scan_heights(tiny, "B", "jumping_jacks")[10:13]
+    assert (H <= h_min + 1e-6).any()  # the scan's holes
+    sigma = 0.002
+    noises = torch.stack([
+        TR.history_noise(H, tpl.faces, sigma, h_min, torch.Generator().manual_seed(s)) - H
+        for s in range(40)
+    ])  # fmt: skip
+    missing = H <= h_min + 1e-6
+    assert (noises[:, missing] == 0).all()  # missing heights stay missing
+    found = ~missing.all(0)
+    std = noises[:, :, found].std(dim=(0, 2))  # per frame of the history
+    assert std[-1] == pytest.approx(sigma, rel=0.15)  # the last frame: sigma
+    ratio = (std / std[-1]).tolist()
+    assert ratio == pytest.approx([(1 / 3) ** 0.5, (2 / 3) ** 0.5, 1.0], rel=0.15)  # a walk
+    # smooth over the body: neighbours (shared edges) move together, unlike white noise
+    e = tpl.faces[:, :2]
+    n = noises[:, -1]
+    ok = ~missing[-1][e[:, 0]] & ~missing[-1][e[:, 1]]
+    a, b = n[:, e[ok, 0]].flatten(), n[:, e[ok, 1]].flatten()
+    assert float(torch.corrcoef(torch.stack((a, b)))[0, 1]) > 0.8
+    g1, g2 = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    assert torch.equal(
+        TR.history_noise(H, tpl.faces, sigma, h_min, g1),
+        TR.history_noise(H, tpl.faces, sigma, h_min, g2),
+    )
+
+
+def test_history_noise_corrupts_the_input_not_the_target(tiny, monkeypatch):
+    cfg = TR.get_config("tiny")
+    torch.manual_seed(0)
+    model = AutoAvatar(cfg.model, tiny.template("B"))
+    seq = tiny.sequence("B", "jumping_jacks")
+    scan_h = scan_heights(tiny, "B", "jumping_jacks")
+    stage = dataclasses.replace(cfg.stages[1], rollout=1, history_noise=0.003)
+    fed, _ = _spy(model, monkeypatch)
+    targets = []
+    real = TR.prior_heights_loss
+    monkeypatch.setattr(
+        TR, "prior_heights_loss", lambda p, t, *a: targets.append(t.clone()) or real(p, t, *a)
+    )
+    u = 10
+    TR.training_step(model, seq, scan_h, u, stage, torch.Generator().manual_seed(0))
+    ((H, _),) = fed
+    diff = (H - scan_h[u - 3 : u]).abs()
+    assert 0.0005 < float(diff.mean()) < 0.005  # noisy: mm, not cm
+    assert torch.equal(targets[0], scan_h[u])  # the target is the scan's, untouched
+    with pytest.raises(ValueError, match="history_noise"):
+        dataclasses.replace(stage, history_noise=0.05)

@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from data_synth.softtissue import oscillator_step
+from geometry3d import quat_from_axis_angle, quat_mul
 
-from ..geometry import quat_from_axis_angle, quat_mul
 from ._harness import Case, run_cases
 
 __all__ = ["check_quat_mul", "check_oscillator_step"]

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import torch
 
+from geometry3d import quat_from_axis_angle
+
 from ..encoding import G_ALPHA, G_BETA, g_transform, pose_derivatives
-from ..geometry import quat_from_axis_angle
 from ..uv import barycentric
 from ._harness import Case, run_cases
 

@@ -1,11 +1,11 @@
 """Ray casting against triangle meshes: trimesh's results, faster.
 
-The virtual cameras of the dataset and the ground-truth heights of stage 1 cast rays at
-triangle meshes (the true surface, a raw scan mesh). trimesh does this with embree when
-embreex is installed; the two functions here return exactly what trimesh's embree path
-returns (same float32 scene, same float32 rays, same query; `all_hits` with a
-``max_distance`` returns the part of it up to there), so data built with either is the
-same bytes. They are only faster:
+The virtual cameras of the world (`data_synth.scanner`) and the method's signed heights on a
+raw scan (`minimal_autoavatar.observer`) cast rays at triangle meshes (the true surface, a
+raw scan mesh). trimesh does this with embree when embreex is installed; the two functions
+here return exactly what trimesh's embree path returns (same float32 scene, same float32
+rays, same query; `all_hits` with a ``max_distance`` returns the part of it up to there), so
+data built with either is the same bytes. They are only faster:
 
 - no ``trimesh.Trimesh`` and its caches for a mesh that is used once;
 - one embree device per process for every scene (creating one costs time);

@@ -1,4 +1,9 @@
-"""Rotations and mesh basics shared by the body model and the method.
+"""Rotations and mesh basics: the layer under both the world and the method.
+
+``data_synth`` (the world: body model, soft tissue, scanner, dataset) and
+``minimal_autoavatar`` (the method) both build on this package, which imports neither:
+quaternion algebra, vertex normals, shape checks, and ray casting against triangle
+meshes (`geometry3d.raycast`).
 
 Conventions, used everywhere in the package:
 

@@ -1,0 +1,153 @@
+"""The method's training targets: the signed heights of the fitted template on the raw scans,
+computed from what the world gives, cached beside the dataset and verified."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from data_synth import dataset as D
+from minimal_autoavatar import targets as TG
+from minimal_autoavatar.evaluate import true_heights
+from minimal_autoavatar.observer import H_MAX, H_MIN, signed_heights_from_mesh
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    D.build("tiny", root, quiet=True)
+    TG.build(D.Dataset("tiny", root), quiet=True)
+    return root
+
+
+def _copy(root, tmp_path):
+    for name in ("tiny", "tiny.heights"):
+        shutil.copytree(root / name, tmp_path / name)
+    return D.Dataset("tiny", tmp_path)
+
+
+def test_heights_are_the_observer_search_on_the_regenerated_scan(root):
+    ds = D.Dataset("tiny", root)
+    h = TG.ScanHeights(ds)("A", "jumping_jacks")
+    n, v = ds.config.n_frames, ds.template("A").num_verts
+    assert h.shape == (n, v) and h.dtype == torch.float32
+    assert h.min() >= H_MIN - 1e-6 and h.max() <= H_MAX + 1e-6
+    assert (h > H_MIN + 1e-4).float().mean() > 0.6  # most rays find the scan
+    frame = 21
+    scan = ds.scan("A", "jumping_jacks", frame)
+    verts, normals = ds.fitted_body("A", "jumping_jacks")
+    want = signed_heights_from_mesh(scan.points, scan.faces, verts[frame], normals[frame])
+    assert torch.equal(h[frame], want)
+
+
+def test_heights_on_the_scan_are_the_true_surfaces_up_to_the_scan_noise(root):
+    # against the synthetic ground truth: the same search on the true surface
+    ds = D.Dataset("tiny", root)
+    frames = [6, 18, 30]
+    h_scan = TG.scan_heights(ds, "B", "jumping_jacks")[frames]
+    h_true = true_heights(ds, "B", "jumping_jacks", frames)
+    found = (h_scan > H_MIN + 1e-6) & (h_true > H_MIN + 1e-6)
+    err = (h_scan - h_true).abs()[found]
+    assert float(err.median()) < 0.003  # a few mm of depth noise at 2.5 m
+    assert float(h_true[found].abs().mean()) > 2 * float(err.median())  # not trivially 0
+
+
+# The sha256 of the tiny preset's heights (every array equal, when they moved out of the
+# dataset, to the gt_heights the one-file format stored).
+TINY_HEIGHTS_SHA256 = {
+    "A/chicken_wings.npy": "a451d847d5ff485bebf0dcaf98c4e9edb43ba1aeeb94eb9b6a22cae383b60d59",
+    "A/jumping_jacks.npy": "348c8ea3f903a37a6c50a2d9b2be32f7094bc9cd19d4338f89e1aee0a5ebe4fc",
+    "A/one_leg_jump.npy": "d1436897b6366f69f5e87a5ac0a4196bc8d4fb7aec72394e73ee77e745e47832",
+    "A/running_on_spot.npy": "4aafd843799e068d70138bbaf7d4cd0d6f8ab61983c87c24cbc09c5725c505af",
+    "B/chicken_wings.npy": "29ac934d2373b54a013dd26e9b5a98b4b8f47e2269ceb46fd58fac6f11624fdc",
+    "B/jumping_jacks.npy": "87515038dcaa2ea922ced376df6a0f40db6bbbf85379d5f8a2e5189346a7c5dc",
+    "B/one_leg_jump.npy": "d760542335bd845348936d1ac3b7d9e190fab9a7d206e639e62d036dd5b257aa",
+    "B/running_on_spot.npy": "1799d7afd35a7f9355d46d4e5ee51bef1296c2fb4bd830d0320a8d427d7bea7d",
+}
+
+
+def test_manifest_records_data_code_and_settings(root):
+    ds = D.Dataset("tiny", root)
+    manifest = json.loads((TG.folder(ds) / "manifest.json").read_text())
+    assert TG.folder(ds) == root / "tiny.heights"
+    assert manifest["dataset"] == ds.manifest_hash and manifest["version"] == TG.version()
+    assert manifest["settings"] == {"h_min": H_MIN, "h_max": H_MAX}
+    assert {rel: f["sha256"] for rel, f in manifest["files"].items()} == TINY_HEIGHTS_SHA256
+    assert TG.check(ds) == ([], {})
+
+
+def test_a_verified_cache_is_not_rebuilt(root, monkeypatch):
+    monkeypatch.setattr(TG, "build", lambda *a, **k: pytest.fail("rebuilt a verified cache"))
+    TG.ScanHeights(D.Dataset("tiny", root))
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "delete"])
+def test_a_broken_file_is_named_and_only_it_recomputed(root, tmp_path, capsys, damage):
+    ds = _copy(root, tmp_path)
+    folder = TG.folder(ds)
+    broken = folder / "B" / "one_leg_jump.npy"
+    before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.rglob("*.npy")}
+    data = broken.read_bytes()
+    if damage == "truncate":
+        broken.write_bytes(data[:-8])
+    elif damage == "flip":
+        broken.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    else:
+        broken.unlink()
+    with pytest.raises(D.DatasetError, match="B/one_leg_jump.npy.*python -m minimal_autoavatar"):
+        TG.ScanHeights(ds, build_if_needed=False)
+    heights = TG.ScanHeights(ds)
+    assert "Recomputing B/one_leg_jump.npy only" in capsys.readouterr().out
+    assert TG.check(ds) == ([], {})
+    for p, (data, mtime) in before.items():
+        assert p.read_bytes() == data
+        if p != broken:
+            assert p.stat().st_mtime_ns == mtime
+    assert np.array_equal(heights("B", "one_leg_jump").numpy(), np.load(broken))
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("version", "0" * 16, "another version of the observer code"),
+        ("dataset", "0" * 16, "computed on other data"),
+        ("settings", {"h_min": -0.03, "h_max": 0.08}, "another search range"),
+    ],
+)
+def test_stale_heights_are_recomputed(root, tmp_path, capsys, monkeypatch, field, value, match):
+    ds = _copy(root, tmp_path)
+    path = TG.folder(ds) / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest[field] = value
+    path.write_text(json.dumps(manifest))
+    problems, broken = TG.check(ds)
+    assert any(match in p for p in problems) and not broken
+    calls = []
+    monkeypatch.setattr(TG, "build", lambda dataset, **k: calls.append(k))
+    TG.ScanHeights(ds)
+    assert calls == [{}]  # every sequence (a rebuild itself: the broken-file tests)
+    assert "Computing the signed heights of 'tiny'" in capsys.readouterr().out
+
+
+def test_the_version_changes_with_the_observer_code(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    here = Path(TG.__file__).parent
+    for name in ("targets.py", "observer.py"):
+        shutil.copy(here / name, tmp_path / name)
+    monkeypatch.setattr(TG, "__file__", str(tmp_path / "targets.py"))
+    same = TG.version()
+    (tmp_path / "observer.py").write_text((here / "observer.py").read_text() + "# edited\n")
+    changed = TG.version()
+    monkeypatch.undo()
+    assert same == TG.version() and changed != same
+
+
+def test_unknown_names_are_explained(root):
+    heights = TG.ScanHeights(D.Dataset("tiny", root))
+    with pytest.raises(ValueError, match="motions"):
+        heights("A", "moonwalk")
