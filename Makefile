@@ -3,6 +3,8 @@
 #   make test   set up .venv, build the tutorial dataset (the shipped model's data) if needed,
 #               run ruff, the unit tests, every notebook (nbval) and the learner-notebook
 #               check, in fast mode
+#   make lab    the same .venv with the lab extras, the tutorial dataset, then JupyterLab
+#               at the first notebook
 # and one for maintainers:
 #   make model      train the tutorial config and write the shipped model
 #   make baselines  the same for the two pose-only models of Table 1 (Pose, Pose+dPose)
@@ -50,6 +52,6 @@ baselines: data
 evaluate: data
 	$(BIN)/python -m minimal_autoavatar evaluate
 
-lab: setup
+lab: data
 	$(BIN)/python -m pip install --quiet -e ".[dev,lab]"
-	$(BIN)/python -m jupyter lab notebooks
+	$(BIN)/python -m jupyter lab notebooks/00_the_jiggling_body_dataset.ipynb

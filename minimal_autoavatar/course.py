@@ -22,19 +22,34 @@ Commands (``python -m minimal_autoavatar.course ...``):
     ``NotImplementedError`` of the stubs, raised in the exercises' check cells, and
     every check cell raises one;
 ``strip [NOTEBOOK ...]``
-    remove outputs and execution counts, as every committed notebook must be.
+    remove outputs and execution counts, as every committed notebook must be;
+``editions --out DIR``
+    write one zip per edition to hand out, ``minimal-autoavatar-learner.zip`` (stubs) and
+    ``minimal-autoavatar-instructor.zip`` (solutions, the instructor guide), each a folder
+    with the notebooks, the package, the environment files and a README for the class;
+``grade PATH ... --out DIR``
+    run learners' completed notebooks headless and grade every exercise
+    (:mod:`minimal_autoavatar.grading`).
+
+Notebooks are read as ``.ipynb`` or as jupytext's percent-format ``.py``
+(:func:`read_percent`).
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import math
 import re
 import sys
-from dataclasses import dataclass
+import time
+import zipfile
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import nbformat
+
+from . import settings
 
 MARKER = re.compile(r"^#\s*EXERCISE\s+(?P<id>\d+\.\d+)\s*:\s*(?P<title>.+?)\s*$")
 REPO = Path(__file__).resolve().parent.parent
@@ -198,6 +213,298 @@ def check_learner(paths: list[Path], timeout: int = 900, cwd: Path | None = None
     return problems
 
 
+# --- notebooks as jupytext percent-format scripts -------------------------------------
+
+_PERCENT = re.compile(r"^# %%(?P<rest>(?:\s.*)?)$")
+
+
+def read_percent(text: str, path: str = "script") -> nbformat.NotebookNode:
+    """A notebook from jupytext's percent format: cells start at ``# %%`` lines,
+    ``# %% [markdown]`` cells hold commented Markdown, a leading ``# ---`` block (jupytext's
+    header) is skipped. Enough for submissions saved by jupytext; jupytext itself is not
+    needed."""
+    lines = text.splitlines()
+    if lines and lines[0].strip() == "# ---":
+        end = next((i for i in range(1, len(lines)) if lines[i].strip() == "# ---"), None)
+        if end is None:
+            raise ValueError(f"{path}: the '# ---' header block is never closed.")
+        lines = lines[end + 1 :]
+    if not any(_PERCENT.match(line) for line in lines):
+        raise ValueError(
+            f"{path}: no '# %%' cell markers; save the notebook as a jupytext percent script "
+            "(jupytext --to py:percent) or hand in the .ipynb."
+        )
+    chunks: list[tuple[str, list[str]]] = []
+    kind, body = "code", []
+    for line in lines:
+        m = _PERCENT.match(line)
+        if m:
+            chunks.append((kind, body))
+            rest = m["rest"].strip()
+            kind = "markdown" if rest.startswith(("[markdown]", "[md]")) else "code"
+            if rest.startswith("[raw]"):
+                kind = "raw"
+            body = []
+        else:
+            body.append(line)
+    chunks.append((kind, body))
+    nb = nbformat.v4.new_notebook()
+    nb.metadata["kernelspec"] = {
+        "name": "python3",
+        "display_name": "Python 3",
+        "language": "python",
+    }
+    for i, (kind, body) in enumerate(chunks):
+        while body and not body[0].strip():
+            body = body[1:]
+        while body and not body[-1].strip():
+            body = body[:-1]
+        if i == 0 and not body:
+            continue  # nothing before the first marker
+        if kind == "code":
+            nb.cells.append(nbformat.v4.new_code_cell("\n".join(body)))
+            continue
+        text_lines = [re.sub(r"^# ?", "", line) if line.startswith("#") else line for line in body]
+        new = nbformat.v4.new_markdown_cell if kind == "markdown" else nbformat.v4.new_raw_cell
+        nb.cells.append(new("\n".join(text_lines)))
+    return nb
+
+
+def write_percent(nb: nbformat.NotebookNode) -> str:
+    """A notebook as a percent-format script that :func:`read_percent` (and jupytext) reads
+    back into the same cells."""
+    parts = []
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            parts.append("# %%\n" + cell.source)
+        else:
+            tag = "[markdown]" if cell.cell_type == "markdown" else "[raw]"
+            body = "\n".join(("# " + line).rstrip() for line in cell.source.split("\n"))
+            parts.append(f"# %% {tag}\n{body}")
+    return "\n\n".join(parts) + "\n"
+
+
+def read_notebook(path: Path) -> nbformat.NotebookNode:
+    """An ``.ipynb`` or a percent-format ``.py`` notebook; ValueError saying what is wrong
+    with it otherwise (not JSON, not a notebook, no cell markers)."""
+    path = Path(path)
+    if path.suffix == ".py":
+        return read_percent(path.read_text(encoding="utf-8", errors="replace"), str(path))
+    if path.suffix != ".ipynb":
+        raise ValueError(f"{path}: not a notebook; hand in an .ipynb or a jupytext .py file.")
+    try:
+        nb = nbformat.read(path, as_version=4)
+    except Exception as err:  # nbformat raises JSON errors, validation errors, ...
+        raise ValueError(f"{path}: not a readable notebook ({type(err).__name__}: {err})") from err
+    if not isinstance(nb.get("cells"), list):
+        raise ValueError(f"{path}: not a notebook: it has no list of cells.")
+    return nb
+
+
+# --- running a notebook in a fresh kernel ---------------------------------------------
+
+
+@dataclass
+class NotebookRun:
+    """How a headless run ended.
+
+    status: ``"completed"``, ``"timeout"`` (the time limit ran out in cell ``stopped_at``) or
+    ``"kernel died"`` (in cell ``stopped_at``). seconds: wall time of the notebook's cells.
+    final_outputs: the outputs of the extra cell run after the notebook (None when it could
+    not run: the kernel was dead or stuck).
+    """
+
+    status: str
+    stopped_at: int | None
+    seconds: float
+    final_outputs: list | None = None
+    errors: list[tuple[int, str]] = field(default_factory=list)
+
+    def describe(self) -> str:
+        if self.status == "completed":
+            return f"ran to the end in {self.seconds:.1f} s"
+        if self.status == "timeout":
+            return f"stopped by the time limit in cell {self.stopped_at} after {self.seconds:.0f} s"
+        return f"the kernel died in cell {self.stopped_at}"
+
+
+def run_notebook(
+    nb: nbformat.NotebookNode,
+    cwd: Path,
+    timeout: float,
+    env: dict[str, str] | None = None,
+    final: str | None = None,
+    final_timeout: float = 120,
+) -> NotebookRun:
+    """Execute ``nb`` in place in a fresh ``python3`` kernel started in ``cwd``.
+
+    timeout: seconds for all the notebook's cells together; when it runs out the kernel is
+    interrupted. final: code run after the notebook in the same kernel (even after a
+    timeout, if the interrupt frees the kernel), within ``final_timeout`` seconds; the kernel
+    is killed at the end in every case. Errors in cells do not stop the run.
+    """
+    from nbclient import NotebookClient
+    from nbclient.exceptions import DeadKernelError
+
+    if timeout <= 0:
+        raise ValueError(f"timeout={timeout}: give the seconds a notebook may run, > 0.")
+    # on a timeout nbclient interrupts the kernel and moves on; a kernel that ignores the
+    # interrupt leaves the extra cell waiting, and is killed at the end
+    client = NotebookClient(
+        nb,
+        timeout=math.ceil(timeout),
+        kernel_name="python3",
+        allow_errors=True,
+        interrupt_on_timeout=True,
+        error_on_timeout={"ename": "TimeoutError", "evalue": "time limit", "traceback": []},
+        iopub_timeout=5,
+    )
+    status, stopped, final_outputs = "completed", None, None
+    start = time.perf_counter()
+    deadline = start + timeout
+    kernel_args = {"cwd": str(cwd)} | ({"env": env} if env is not None else {})
+    with client.setup_kernel(**kernel_args):
+        client.reset_execution_trackers()
+        for i, cell in enumerate(nb.cells):
+            if cell.cell_type != "code":
+                continue
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                status, stopped = "timeout", i
+                break
+            client.timeout = max(1, math.ceil(left))
+            try:
+                client.execute_cell(cell, i)
+            except DeadKernelError:
+                status, stopped = "kernel died", i
+                break
+            if time.perf_counter() >= deadline:
+                status, stopped = "timeout", i
+                break
+        seconds = time.perf_counter() - start
+        if final is not None and status != "kernel died":
+            nb.cells.append(nbformat.v4.new_code_cell(final))
+            client.timeout = max(1, math.ceil(final_timeout))
+            try:
+                client.execute_cell(nb.cells[-1], len(nb.cells) - 1)
+                final_outputs = nb.cells[-1].outputs
+            except DeadKernelError:
+                final_outputs = None
+            finally:
+                nb.cells.pop()
+    errors = [
+        (i, f"{o.ename}: {o.evalue}")
+        for i, c in enumerate(nb.cells)
+        if c.cell_type == "code"
+        for o in c.get("outputs", [])
+        if o.output_type == "error"
+    ]
+    return NotebookRun(status, stopped, seconds, final_outputs, errors)
+
+
+# --- editions to hand out -------------------------------------------------------------
+
+EDITIONS = ("learner", "instructor")
+FIRST_NOTEBOOK = "00_the_jiggling_body_dataset.ipynb"
+# what a class needs beside the notebooks: the package and its data generator (the checks
+# compare with the package's reference functions), the environment and the start command
+_KIT_FILES = ("pyproject.toml", "environment.yml", "Makefile", "binder/environment.yml",
+              "binder/postBuild")  # fmt: skip
+_KIT_TREES = ("minimal_autoavatar", "data_synth")
+_GUIDES = {"learner": ("GLOSSARY.md",), "instructor": ("GLOSSARY.md", "INSTRUCTORS.md")}
+
+CLASS_README = """# minimal-autoavatar: {title}
+
+AutoAvatar (Bai et al., ECCV 2022) rebuilt from scratch on a procedural jiggling body, one
+notebook per stage of the method, on a laptop CPU: no download, no GPU.
+
+{what}
+
+## Start
+
+With conda (the kernel is the environment's own Python, `python3`):
+
+```bash
+conda env create -f environment.yml
+conda activate minimal-autoavatar
+python -m data_synth build --preset tutorial --if-needed   # once, about 2 minutes
+jupyter lab notebooks/{first}
+```
+
+Without conda, with Python 3.11+ and `make`: `make lab` (a `.venv/` in this folder, the
+dataset, then JupyterLab at the first notebook).
+
+Each notebook runs top to bottom in a fresh kernel; `{fast}=1` before `jupyter lab`
+shrinks every size (seconds to a few minutes a notebook). `notebooks/GLOSSARY.md` names every
+symbol of the paper and the code that computes it.
+"""
+
+_EDITION_TEXT = {
+    "learner": (
+        "learner edition",
+        "Every exercise raises `NotImplementedError` until you write it; the cell after it "
+        "checks your answer and names the case it gets wrong. Hand in the notebooks as they "
+        "are (`.ipynb`, or jupytext percent `.py`), run top to bottom.",
+    ),
+    "instructor": (
+        "instructor edition",
+        "The notebooks with their solutions. `notebooks/INSTRUCTORS.md` is the guide: goals, "
+        "times, points and the mistakes each check rejects. Grade a class with\n"
+        "`python -m minimal_autoavatar.course grade SUBMISSIONS/ --out grades/`; hand out "
+        "`minimal-autoavatar-learner.zip`.",
+    ),
+}
+
+
+def _kit_members(root: Path) -> list[Path]:
+    members = [root / f for f in _KIT_FILES if (root / f).exists()]
+    for tree in _KIT_TREES:
+        members += sorted(
+            p
+            for p in (root / tree).rglob("*")
+            if p.is_file() and "__pycache__" not in p.parts and p.suffix != ".pyc"
+        )
+    return members
+
+
+def build_editions(out: Path, notebooks: list[Path] | None = None, root: Path = REPO) -> list[Path]:
+    """Write ``minimal-autoavatar-<edition>.zip`` for each edition into ``out``: a folder of
+    that name with the notebooks (stubbed for learners, solutions for instructors, without
+    outputs), the guides, the package, the environment files and a README with the command
+    that starts the class. Returns the zips' paths."""
+    notebooks = notebooks or sorted((root / "notebooks").glob("*.ipynb"))
+    out.mkdir(parents=True, exist_ok=True)
+    kit = _kit_members(root)
+    missing = [g for e in EDITIONS for g in _GUIDES[e] if not (root / "notebooks" / g).is_file()]
+    if missing:
+        raise FileNotFoundError(f"notebooks/{missing[0]} is missing; the editions include it.")
+    written = []
+    for edition in EDITIONS:
+        name = f"minimal-autoavatar-{edition}"
+        target = out / f"{name}.zip"
+        tmp = target.with_suffix(".zip.part")
+        title, what = _EDITION_TEXT[edition]
+        readme = CLASS_README.format(
+            title=title, what=what, first=FIRST_NOTEBOOK, fast=settings.FAST_ENV
+        )
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
+            z.writestr(f"{name}/README.md", readme)
+            for path in kit:
+                z.write(path, f"{name}/{path.relative_to(root).as_posix()}")
+            for guide in _GUIDES[edition]:
+                z.write(root / "notebooks" / guide, f"{name}/notebooks/{guide}")
+            for path in notebooks:
+                nb = nbformat.read(path, as_version=4)
+                if edition == "learner":
+                    nb = learner_notebook(nb, str(path))
+                else:
+                    strip_notebook(nb)
+                z.writestr(f"{name}/notebooks/{path.name}", nbformat.writes(nb))
+        tmp.replace(target)
+        written.append(target)
+    return written
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m minimal_autoavatar.course")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -208,7 +515,54 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("folder", type=Path)
     s = sub.add_parser("strip", help="remove outputs and execution counts")
     s.add_argument("notebooks", nargs="*", type=Path, help="default: every notebook")
+    e = sub.add_parser("editions", help="write a zip per edition (learner, instructor)")
+    e.add_argument("--out", type=Path, default=Path("dist"), help="output folder (dist/)")
+    g = sub.add_parser("grade", help="run and grade learners' completed notebooks")
+    g.add_argument(
+        "paths",
+        nargs="+",
+        type=Path,
+        help="folders with one subfolder or one notebook per learner, or notebooks",
+    )
+    g.add_argument("--out", type=Path, default=Path("grades"), help="reports (grades/)")
+    g.add_argument("--timeout", type=float, default=900, help="seconds per notebook (900)")
+    g.add_argument(
+        "--check-timeout",
+        type=float,
+        default=120,
+        help="seconds for all the checks of a notebook, after it ran (120)",
+    )
+    g.add_argument(
+        "--notebooks",
+        nargs="+",
+        metavar="NN",
+        help="the notebooks assigned (default: those handed in)",
+    )
+    g.add_argument("--normal", action="store_true",
+                   help="normal mode (default: fast; the checks are the same)")  # fmt: skip
     args = parser.parse_args(argv)
+
+    if args.command == "editions":
+        for p in build_editions(args.out):
+            print(f"wrote {p} ({p.stat().st_size / 2**20:.1f} MiB)")
+        return 0
+    if args.command == "grade":
+        from . import grading
+
+        try:
+            grading.grade(
+                args.paths,
+                args.out,
+                timeout=args.timeout,
+                check_timeout=args.check_timeout,
+                fast=not args.normal,
+                notebooks=args.notebooks,
+            )
+        except ValueError as err:
+            print(err, file=sys.stderr)
+            return 2
+        print(f"reports in {args.out}/class.md, {args.out}/class.csv and {args.out}/learners/")
+        return 0
 
     if args.command == "build-learner":
         notebooks = args.notebooks or sorted(NOTEBOOKS.glob("*.ipynb"))

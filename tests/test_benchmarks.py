@@ -1,6 +1,7 @@
 """benchmarks/observer_vs_grid.py: right on a shape whose heights are known, and runs end to
 end at a tiny size (the notebook 01 cost table and the full benchmark use the same code);
-benchmarks/raycast.py runs end to end on the tiny dataset."""
+benchmarks/raycast.py runs end to end on the tiny dataset; benchmarks/notebook_times.py times a
+notebook and refuses one that raises."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import nbformat
 import numpy as np
 import pytest
 import torch
@@ -181,3 +183,21 @@ def test_scan_resolution_benchmark_runs_and_measures(capsys):
     assert "|dh| mean" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         script.main(["--preset", "tiny", "--sizes", "96-72"])
+
+
+def test_notebook_times_runs_a_notebook_and_reads_its_cpu_time(tmp_path):
+    spec = importlib.util.spec_from_file_location(
+        "notebook_times", ROOT / "benchmarks" / "notebook_times.py"
+    )
+    times = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(times)
+    fixture = tmp_path / "nb" / "fx.ipynb"
+    fixture.parent.mkdir()
+    fixture.write_bytes((ROOT / "tests" / "fixtures" / "exercise_fixture.ipynb").read_bytes())
+    wall, cpu = times.time_notebook(fixture, fast=True, timeout=120)
+    assert 0 < cpu and 0 < wall < 120
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_code_cell("1 / 0")]
+    nbformat.write(nb, fixture)
+    with pytest.raises(RuntimeError, match="ZeroDivisionError"):
+        times.time_notebook(fixture, fast=True, timeout=120)

@@ -32,9 +32,9 @@ def _pyproject_requirements() -> dict[str, str]:
     return out
 
 
-def _environment_requirements() -> dict[str, str]:
+def _environment_requirements(path: str = "environment.yml") -> dict[str, str]:
     out = {}
-    text = (ROOT / "environment.yml").read_text()
+    text = (ROOT / path).read_text()
     for line in text.split("\ndependencies:\n", 1)[1].splitlines():
         m = re.match(r"^  - ([A-Za-z0-9_.\-]+)(.*)$", line)
         if m and m[1] not in ("python", "pip"):
@@ -50,6 +50,33 @@ def test_environment_yml_mirrors_pyproject():
     )
     differ = {k: (pip[k], conda[k]) for k in pip if pip[k] != conda[k]}
     assert not differ, f"version bounds differ (pyproject, environment.yml): {differ}"
+
+
+def test_binder_environment_is_the_conda_environment_without_the_package():
+    """repo2docker reads binder/ (and then nothing at the top level): the same packages as
+    environment.yml, the package itself and the tutorial dataset installed by postBuild."""
+    assert _environment_requirements("binder/environment.yml") == _environment_requirements()
+    binder = (ROOT / "binder" / "environment.yml").read_text()
+    assert "-e ." not in binder.split("dependencies:", 1)[1], "postBuild installs the package"
+    assert "--no-deps -e ." in (ROOT / "environment.yml").read_text()
+    post = ROOT / "binder" / "postBuild"
+    assert post.stat().st_mode & 0o111, "chmod +x binder/postBuild: repo2docker runs it"
+    lines = [ln.strip() for ln in post.read_text().splitlines()]
+    assert lines[0].startswith("#!") and "set -euo pipefail" in lines
+    install = lines.index("python -m pip install --no-deps -e .")
+    build = lines.index("python -m data_synth build --preset tutorial --if-needed")
+    assert install < build, "install the package before building its dataset"
+
+
+def test_class_environment_is_documented():
+    readme = (ROOT / "README.md").read_text()
+    for text in ("conda env create -f environment.yml", "conda activate minimal-autoavatar",
+                 "make lab", "binder/", "python3"):  # fmt: skip
+        assert text in readme, text
+    make = (ROOT / "Makefile").read_text()
+    lab = make.split("\nlab:", 1)[1].split("\n\n", 1)[0]
+    first = sorted((ROOT / "notebooks").glob("*.ipynb"))[0].name
+    assert f"jupyter lab notebooks/{first}" in lab, "make lab opens the first notebook"
 
 
 def test_user_facing_torch_requirement_is_a_range():

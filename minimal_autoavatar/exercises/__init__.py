@@ -17,4 +17,25 @@ from .nb05 import *  # noqa: F403
 CHECKS: list[str] = [
     name for module in (nb00, nb01, nb02, nb03, nb04, nb05) for name in module.__all__
 ]
-__all__ = ["Case", "ExerciseFailed", "run_cases", "CHECKS", *CHECKS]
+
+# Points of each exercise, by its number in the notebooks (``# EXERCISE 1.2: ...``): what
+# ``python -m minimal_autoavatar.course grade`` awards for a passing check. One line: a
+# formula; two or three: a loop, a gather or a case that is easy to miss; more: several
+# steps that have to agree. tests/test_grading.py fails when an exercise has no points or
+# points name no exercise.
+POINTS: dict[str, int] = {
+    "0.1": 2,  # quat_mul
+    "0.2": 3,  # oscillator_step
+    "1.1": 1,  # secant_step
+    "1.2": 3,  # bracket_first_crossing
+    "2.1": 2,  # pose_derivative
+    "2.2": 1,  # g_transform
+    "2.3": 3,  # splat_face
+    "3.1": 3,  # neighbour_features
+    "3.2": 2,  # weighted_pooling
+    "4.1": 1,  # eikonal_loss
+    "4.2": 1,  # offsurface_loss
+    "5.1": 2,  # rollout_step
+    "5.2": 2,  # target_frames
+}
+__all__ = ["Case", "ExerciseFailed", "run_cases", "CHECKS", "POINTS", *CHECKS]

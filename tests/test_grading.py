@@ -1,0 +1,253 @@
+"""Grading a class (`python -m minimal_autoavatar.course grade`) on generated submissions, the
+points table, the percent-format reader and the editions handed out."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import sys
+import zipfile
+from pathlib import Path
+
+import nbformat
+import pytest
+
+from minimal_autoavatar import course, grading
+from minimal_autoavatar.exercises import CHECKS, POINTS
+
+ROOT = Path(__file__).resolve().parent.parent
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+_spec = importlib.util.spec_from_file_location("grading_bench", ROOT / "benchmarks" / "grading.py")
+bench = importlib.util.module_from_spec(_spec)
+sys.modules["grading_bench"] = bench
+_spec.loader.exec_module(bench)
+
+
+def test_every_exercise_has_points_and_every_point_an_exercise():
+    found = {
+        e.id: path.name
+        for path in NOTEBOOKS
+        for e in course.find_exercises(nbformat.read(path, as_version=4), str(path))
+    }
+    assert set(POINTS) == set(found), (
+        f"exercises without points: {sorted(set(found) - set(POINTS))}; "
+        f"points without an exercise: {sorted(set(POINTS) - set(found))}"
+    )
+    assert all(isinstance(p, int) and p > 0 for p in POINTS.values()), POINTS
+
+
+def test_assigned_exercises_name_real_checks():
+    assigned = grading.assigned_exercises()
+    assert sorted(assigned) == [p.name[:2] for p in NOTEBOOKS]
+    for exercises in assigned.values():
+        for a in exercises:
+            assert a.check in CHECKS and a.args and a.points == POINTS[a.id], a
+
+
+def test_check_call_is_parsed_or_refused():
+    assert grading.check_call("x = 1\ncheck_f(f, g[0])\n", "w") == ("check_f", ("f", "g[0]"))
+    with pytest.raises(ValueError, match="no check_"):
+        grading.check_call("print(f)", "w")
+    with pytest.raises(ValueError, match="by position"):
+        grading.check_call("check_f(func=f)", "w")
+
+
+def test_percent_format_round_trip_and_jupytext_header():
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [
+        nbformat.v4.new_markdown_cell("# Title\n\nSome *text*, $h_j$.\n\n- a list"),
+        nbformat.v4.new_code_cell("import torch\n\n\ndef f(x):\n    return x  # %% not a marker"),
+        nbformat.v4.new_code_cell("f(1)"),
+    ]
+    text = course.write_percent(nb)
+    back = course.read_percent(text)
+    assert [(c.cell_type, c.source) for c in back.cells] == [
+        (c.cell_type, c.source) for c in nb.cells
+    ]
+    header = "# ---\n# jupyter:\n#   kernelspec:\n#     name: python3\n# ---\n\n"
+    with_header = course.read_percent(header + "# %% tags=['x']\nx = 1\n\n# %% [md]\n# hi\n")
+    assert [(c.cell_type, c.source) for c in with_header.cells] == [
+        ("code", "x = 1"),
+        ("markdown", "hi"),
+    ]
+    with pytest.raises(ValueError, match="no '# %%' cell markers"):
+        course.read_percent("x = 1\n")
+
+
+def test_unreadable_files_are_named(tmp_path):
+    bad = tmp_path / "01_x.ipynb"
+    bad.write_text('{"cells": [')
+    with pytest.raises(ValueError, match="not a readable notebook"):
+        course.read_notebook(bad)
+    with pytest.raises(ValueError, match="hand in an .ipynb"):
+        course.read_notebook(tmp_path / "notes.txt")
+
+
+def test_the_notebook_is_found_from_its_name_or_its_markers(tmp_path):
+    known = grading.assigned_exercises()
+    nb = nbformat.read(NOTEBOOKS[4], as_version=4)
+    assert grading.notebook_number(Path("04_mine.ipynb"), None, known) == "04"
+    assert grading.notebook_number(Path("alice.ipynb"), nb, known) == "04"
+    assert grading.notebook_number(Path("alice.ipynb"), None, known) is None
+
+
+def test_submissions_are_found_per_learner(tmp_path):
+    (tmp_path / "ann" / "sub").mkdir(parents=True)
+    (tmp_path / "ann" / "01_a.ipynb").write_text("{}")
+    (tmp_path / "ann" / "sub" / "02_b.py").write_text("# %%\n")
+    (tmp_path / "ann" / ".ipynb_checkpoints").mkdir()
+    (tmp_path / "ann" / ".ipynb_checkpoints" / "01_a-checkpoint.ipynb").write_text("{}")
+    (tmp_path / "bob.ipynb").write_text("{}")
+    (tmp_path / "notes.txt").write_text("")
+    found = grading.find_submissions([tmp_path])
+    assert {k: [p.name for p in v[1]] for k, v in found.items()} == {
+        "ann": ["01_a.ipynb", "02_b.py"],
+        "bob": ["bob.ipynb"],
+    }
+    with pytest.raises(ValueError, match="two submissions for the learner 'bob'"):
+        grading.find_submissions([tmp_path, tmp_path / "bob.ipynb"])
+    with pytest.raises(ValueError, match="no such folder"):
+        grading.find_submissions([tmp_path / "missing"])
+
+
+def test_grade_refuses_an_empty_class_and_bad_arguments(tmp_path, capsys):
+    assert course.main(["grade", str(tmp_path), "--out", str(tmp_path / "g")]) == 2
+    assert "no submissions" in capsys.readouterr().err
+    (tmp_path / "ann.ipynb").write_text("{}")
+    with pytest.raises(ValueError, match="timeout"):
+        grading.grade([tmp_path], tmp_path / "g", timeout=0)
+    with pytest.raises(ValueError, match="no such tutorial notebook"):
+        grading.grade([tmp_path], tmp_path / "g", notebooks=["42"])
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    files = (p for p in folder.rglob("*") if p.is_file())
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in files}
+
+
+def test_grading_a_generated_class(tmp_path, monkeypatch):
+    """Notebook 04 (its imports, exercise and check cells) handed in solved (.ipynb and
+    jupytext .py), as stubs, with each plausible mistake its checks know, looping forever,
+    killing its kernel, not JSON, and deleting files beside and above its folder: every
+    exercise judged as expected, the loop stopped by the time limit, nothing outside the
+    scratch copies touched, the reports written."""
+    folder = tmp_path / "class"
+    expected = bench.make_class(folder, [NOTEBOOKS[4]])
+    home = tmp_path / "home"  # the grader's own HOME: ~/sentinel of a kernel must not reach it
+    home.mkdir()
+    (home / "sentinel").write_text("keep")
+    monkeypatch.setenv("HOME", str(home))
+    before = _tree(folder)
+    lines = []
+    reports = grading.grade([folder], tmp_path / "grades", timeout=25, progress=lines.append)
+
+    counts = bench.judged_as_expected(reports, expected)
+    assert counts == {name: (2, 2) for name in expected}, counts
+    assert {r.learner for r in reports} == set(expected) and len(lines) == len(expected)
+    assert _tree(folder) == before, "the submissions' folder changed"
+    assert (home / "sentinel").read_text() == "keep"
+    by = {r.learner: r for r in reports}
+    assert by["solved"].points == by["solved"].max_points == POINTS["4.1"] + POINTS["4.2"]
+    assert "stopped by the time limit" in by["endless"].runs["04_igr_losses.ipynb"]
+    assert "not defined" in by["endless"].results[0].message
+    assert "kernel died" in by["crash"].results[0].message
+    assert "not a readable notebook" in by["invalid"].results[0].message
+    assert all(r.message.startswith("not done: Exercise 4.") for r in by["stub"].results)
+    for name in expected:
+        if name.startswith("wrong_"):
+            assert all("wrong answer on the case" in r.message for r in by[name].results), name
+    assert by["endless"].seconds < 60 and by["invalid"].seconds < 5
+
+    with (tmp_path / "grades" / "class.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * len(expected) and set(rows[0]) == set(grading.COLUMNS)
+    assert {(r["learner"], r["exercise"]) for r in rows if r["passed"] == "True"} == {
+        (n, e) for n in ("solved", "solved_py", "mallory") for e in ("4.1", "4.2")
+    }
+    summary = (tmp_path / "grades" / "class.md").read_text()
+    assert "| solved | 2 / 2 |" in summary and "| 4.1 | the Eikonal loss | 1 | 3 of " in summary
+    mine = (tmp_path / "grades" / "learners" / "wrong_1.md").read_text()
+    assert mine.startswith("# wrong_1: 0 / 2 points") and "hint:" in mine
+
+
+def _solution_lines() -> list[str]:
+    """Every line of every exercise's solution body (no signature, no docstring)."""
+    import ast
+
+    lines = []
+    for path in NOTEBOOKS:
+        nb = nbformat.read(path, as_version=4)
+        for e in course.find_exercises(nb, str(path)):
+            for fn in ast.parse(nb.cells[e.cell].source).body:
+                for stmt in fn.body[1:]:
+                    lines += [ln.strip() for ln in ast.unparse(stmt).splitlines()]
+    return [ln for ln in lines if len(ln) > 12]
+
+
+def test_editions_hold_what_a_class_needs_and_learners_get_no_solution(tmp_path):
+    learner_zip, instructor_zip = course.build_editions(tmp_path)
+    solutions = _solution_lines()
+    assert len(solutions) > 20
+    with zipfile.ZipFile(learner_zip) as z:
+        names = z.namelist()
+        top = "minimal-autoavatar-learner/"
+        kit = ["README.md", "environment.yml", "pyproject.toml", "Makefile", "binder/postBuild",
+               "minimal_autoavatar/exercises/__init__.py", "notebooks/GLOSSARY.md"]  # fmt: skip
+        for must in kit + [f"notebooks/{p.name}" for p in NOTEBOOKS]:
+            assert top + must in names, must
+        assert top + "notebooks/INSTRUCTORS.md" not in names
+        readme = z.read(top + "README.md").decode()
+        assert "conda env create -f environment.yml" in readme
+        assert f"jupyter lab notebooks/{course.FIRST_NOTEBOOK}" in readme
+        # the package holds the reference functions the checks compare with; everything
+        # else handed to learners (notebooks, guides, README) holds no solution line
+        for name in names:
+            if name.startswith((top + "minimal_autoavatar/", top + "data_synth/")):
+                continue
+            if name.endswith((".pt", ".npz")):
+                continue
+            text = z.read(name).decode()
+            if name.endswith(".ipynb"):
+                text = "\n".join(c.source for c in nbformat.reads(text, as_version=4).cells)
+            leaked = [ln for ln in solutions if ln in text]
+            assert not leaked, f"{name} holds solution lines: {leaked[:3]}"
+        nb = nbformat.reads(z.read(top + f"notebooks/{NOTEBOOKS[4].name}"), as_version=4)
+        assert sum("raise NotImplementedError" in c.source for c in nb.cells) == 2
+    with zipfile.ZipFile(instructor_zip) as z:
+        top = "minimal-autoavatar-instructor/"
+        assert top + "notebooks/INSTRUCTORS.md" in z.namelist()
+        nb = nbformat.reads(z.read(top + f"notebooks/{NOTEBOOKS[4].name}"), as_version=4)
+        source = "\n".join(c.source for c in nb.cells)
+        assert "return ((grad.norm(dim=-1) - 1.0) ** 2).mean()" in source
+        assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")
+
+
+def test_instructor_guide_lists_every_notebook_and_exercise_with_its_points():
+    guide = (ROOT / "notebooks" / "INSTRUCTORS.md").read_text()
+    for path in NOTEBOOKS:
+        assert f"\n## {path.name[:2]} " in guide, f"INSTRUCTORS.md has no section for {path.name}"
+        for e in course.find_exercises(nbformat.read(path, as_version=4), str(path)):
+            points = POINTS[e.id]
+            entry = f"- {e.id} `{e.functions[0]}`, {points} point{'s' if points > 1 else ''}."
+            assert entry in guide, f"INSTRUCTORS.md: add '{entry}'"
+    assert f"{sum(POINTS.values())} in all" in guide
+    assert "python benchmarks/notebook_times.py" in guide, "quote the times with their command"
+
+
+def test_a_kernel_that_does_not_start_fails_that_learner_only(tmp_path, monkeypatch):
+    nb = nbformat.read(NOTEBOOKS[4], as_version=4)
+    for name in ("ann", "bob"):
+        (tmp_path / "class" / name).mkdir(parents=True)
+        nbformat.write(nb, tmp_path / "class" / name / NOTEBOOKS[4].name)
+    calls = []
+
+    def no_kernel(*args, **kwargs):
+        calls.append(args)
+        raise RuntimeError("no such kernel: python3")
+
+    monkeypatch.setattr(course, "run_notebook", no_kernel)
+    reports = grading.grade([tmp_path / "class"], tmp_path / "g", progress=lambda s: None)
+    assert len(calls) == 2 and [r.learner for r in reports] == ["ann", "bob"]
+    for r in reports:
+        assert all("the kernel did not start (RuntimeError: no such kernel" in x.message
+                   for x in r.results)  # fmt: skip
