@@ -406,11 +406,11 @@ def run_notebook(
 
 EDITIONS = ("learner", "instructor")
 FIRST_NOTEBOOK = "00_the_jiggling_body_dataset.ipynb"
-# what a class needs beside the notebooks: the package and its data generator (the checks
+# what a class needs beside the notebooks: the packages, method, world and geometry (the checks
 # compare with the package's reference functions), the environment and the start command
 _KIT_FILES = ("pyproject.toml", "environment.yml", "Makefile", "binder/environment.yml",
               "binder/postBuild")  # fmt: skip
-_KIT_TREES = ("minimal_autoavatar", "data_synth")
+_KIT_TREES = ("minimal_autoavatar", "data_synth", "geometry3d")
 _GUIDES = {"learner": ("GLOSSARY.md",), "instructor": ("GLOSSARY.md", "INSTRUCTORS.md")}
 
 CLASS_README = """# minimal-autoavatar: {title}

@@ -65,7 +65,8 @@ def test_binder_environment_is_the_conda_environment_without_the_package():
     assert lines[0].startswith("#!") and "set -euo pipefail" in lines
     install = lines.index("python -m pip install --no-deps -e .")
     build = lines.index("python -m data_synth build --preset tutorial --if-needed")
-    assert install < build, "install the package before building its dataset"
+    heights = lines.index("python -m minimal_autoavatar heights --preset tutorial")
+    assert install < build < heights, "install the package, build its dataset, then the heights"
 
 
 def test_class_environment_is_documented():
