@@ -7,11 +7,16 @@
 #   make model      train the tutorial config and write the shipped model
 #   make baselines  the same for the two pose-only models of Table 1 (Pose, Pose+dPose)
 #   make evaluate   every shipped model beside Template and Hold (outputs/evaluate)
+# model and baselines are safe to repeat: a finished run says so and is kept, an interrupted
+# one resumes, and an export already made from the same checkpoint is kept; RESTART=1 trains
+# from scratch (and so exports again), e.g. make model RESTART=1.
 # TORCH picks the PyTorch wheel, e.g. make test TORCH=torch==2.13.0
 PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch>=2.2
+RESTART ?=
 BIN := $(VENV)/bin
+TRAIN_FLAGS := $(if $(filter 1 yes true,$(RESTART)),--restart)
 
 .PHONY: setup data demo test model baselines evaluate lab
 
@@ -38,12 +43,12 @@ test: data
 		tests notebooks
 
 model: data
-	$(BIN)/python -m minimal_autoavatar train --config tutorial --restart
+	$(BIN)/python -m minimal_autoavatar train --config tutorial $(TRAIN_FLAGS)
 	$(BIN)/python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
 
 baselines: data
 	for c in tutorial_pose tutorial_pose_dpose; do \
-		$(BIN)/python -m minimal_autoavatar train --config $$c --restart && \
+		$(BIN)/python -m minimal_autoavatar train --config $$c $(TRAIN_FLAGS) && \
 		$(BIN)/python -m minimal_autoavatar export-model runs/$$c/checkpoint.pt || exit 1; \
 	done
 

@@ -4,6 +4,10 @@ python -m data_synth build --preset tutorial [--root DIR] [--if-needed]
 python -m data_synth info [--root DIR]
 python -m data_synth stats --preset tutorial [--root DIR]
 python -m data_synth export --preset tiny --subject A --motion jumping_jacks --frame 10 --out DIR
+
+--root DIR (before or after the command) or $AUTOAVATAR_DATA: where the datasets live.
+A mistake (an unknown subject or motion, a frame out of range, a dataset that cannot be
+used) is answered with one line on stderr and exit status 2.
 """
 
 from __future__ import annotations
@@ -24,9 +28,13 @@ def _info(root: Path) -> int:
         if not (folder / "manifest.json").exists():
             print(f"  {preset:9s} not built  (python -m data_synth build --preset {preset})")
             continue
-        manifest = json.loads((folder / "manifest.json").read_text())
-        size = sum(f["bytes"] for f in manifest.get("files", {}).values()) / 2**20
         status = "ok" if not problems else "NEEDS REBUILD: " + "; ".join(problems)
+        try:
+            files = json.loads((folder / "manifest.json").read_text()).get("files", {})
+            size = sum(f["bytes"] for f in files.values()) / 2**20
+        except (ValueError, TypeError, KeyError, AttributeError):  # the problems name it
+            print(f"  {preset:9s} {status}")
+            continue
         n = len(config.subjects) * len(config.motions)
         print(
             f"  {preset:9s} {n} sequences x {config.n_frames} frames, {size:.1f} MiB, "
@@ -43,6 +51,14 @@ def _export(args) -> int:
     from .body import template_to_trimesh
     from .scanner import scan_to_trimesh
 
+    config = dataset.get_config(args.preset)  # checked before a missing dataset is built
+    _choose("--subject", args.subject, config.subjects, f"the subjects of '{args.preset}'")
+    _choose("--motion", args.motion, config.motions, f"the motions of '{args.preset}'")
+    if not 0 <= args.frame < config.n_frames:
+        raise UsageError(
+            f"--frame must be in [0, {config.n_frames}) (the frames of a '{args.preset}' "
+            f"sequence), got {args.frame}."
+        )
     ds = dataset.Dataset(args.preset, args.root)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -62,6 +78,30 @@ def _export(args) -> int:
     return 0
 
 
+class UsageError(ValueError):
+    """A command-line value that does not fit: the message names it and the valid ones."""
+
+
+def _choose(option: str, value: str, choices, what: str) -> None:
+    if value not in choices:
+        raise UsageError(f"{option} must be one of {list(choices)} ({what}), got {value!r}.")
+
+
+# What a user's mistake raises: each message says what is wrong and what to do.
+USER_ERRORS = (dataset.DatasetError, ValueError, OSError)
+
+
+def report(err: BaseException, prog: str, paths: str) -> int:
+    """One line on stderr for a user's mistake (no traceback); the exit status, 2.
+    paths: the options that name files, for the hint after a file-system error."""
+    if isinstance(err, OSError) and err.filename:
+        message = f"cannot use {err.filename}: {err.strerror}; check {paths}."
+    else:
+        message = " ".join(str(err).split())
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m data_synth",
@@ -77,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="only when the files on disk are missing, stale or corrupt (checks the manifest)",
     )
-    sub.add_parser("info", help="what is on disk, and whether it is usable")
+    i = sub.add_parser("info", help="what is on disk, and whether it is usable")
     s = sub.add_parser("stats", help="measured scan noise, holes and dynamics of a preset")
     s.add_argument("--preset", default="tutorial", choices=sorted(dataset.PRESETS))
     s.add_argument("--frames", type=int, default=4, help="frames re-scanned per sequence")
@@ -87,11 +127,17 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--motion", default="jumping_jacks")
     e.add_argument("--frame", type=int, default=40)
     e.add_argument("--out", default="outputs/export")
-    for p in (b, s, e):  # --root also accepted after the command
-        p.add_argument("--root", type=Path, default=argparse.SUPPRESS)
+    for p in (b, i, s, e):  # --root also accepted after the command
+        p.add_argument("--root", type=Path, default=argparse.SUPPRESS, help="data folder")
     args = parser.parse_args(argv)
-    root = Path(args.root) if args.root else dataset.default_root()
+    try:
+        return _run(args)
+    except USER_ERRORS as err:
+        return report(err, parser.prog, f"--root (or ${dataset.DATA_ENV}) and --out")
 
+
+def _run(args) -> int:
+    root = Path(args.root) if args.root else dataset.default_root()
     if args.command == "build":
         problems = dataset.verify(args.preset, root) if args.if_needed else ["asked to build"]
         if problems:
@@ -104,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "stats":
         from .stats import print_stats
 
+        if args.frames < 1:
+            raise UsageError(f"--frames must be at least 1 (frames re-scanned), got {args.frames}.")
         print_stats(dataset.Dataset(args.preset, root), frames_per_sequence=args.frames)
         return 0
     args.root = root

@@ -8,6 +8,13 @@ rollout         python -m minimal_autoavatar rollout [--checkpoint FILE] --motio
 export-model    python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
 evaluate        python -m minimal_autoavatar evaluate: the shipped models beside Template and
                 Hold, 1 to 30 rollout steps, both splits (Markdown and CSV in outputs/evaluate)
+
+Every command takes --data-root DIR (or --root DIR, or $AUTOAVATAR_DATA): where the datasets
+live. A mistake (an unknown motion, a missing checkpoint, a checkpoint of other data or of
+another config, a dataset that cannot be used) is answered with one line on stderr and
+exit status 2. Every command is safe to run twice: a finished training says so and changes
+nothing (--restart trains again), an export already made from the same checkpoint is left
+alone (--force makes it again), and the other commands write the same files again.
 """
 
 from __future__ import annotations
@@ -63,15 +70,25 @@ def rollout_command(
     resolution: int,
     out: Path,
     device: str = "cpu",
+    data_root: Path | None = None,
 ) -> int:
-    from data_synth.dataset import Dataset
+    from data_synth.dataset import Dataset, get_config
 
     from .pretrained import SHIPPED
     from .train import TrainConfig, load_checkpoint, load_model
 
     checkpoint = checkpoint or SHIPPED
     config = TrainConfig.from_dict(load_checkpoint(checkpoint)["config"])
-    ds = Dataset(config.dataset)
+    data = get_config(config.dataset)  # the names, checked before the data is loaded
+    _choose("--motion", motion, data.motions, f"the motions of the '{config.dataset}' dataset")
+    if frames < 1:
+        raise UsageError(f"--frames must be at least 1, got {frames}.")
+    if not start < data.n_frames:
+        raise UsageError(
+            f"--start must be below {data.n_frames} (the frames of a '{config.dataset}' "
+            f"sequence), got {start}."
+        )
+    ds = Dataset(config.dataset, data_root)
     model, _ = load_model(checkpoint, ds, device)
     subject = config.subject
     start = max(start, model.history)
@@ -82,7 +99,7 @@ def rollout_command(
     return 0
 
 
-def demo(out: Path) -> int:
+def demo(out: Path, data_root: Path | None = None) -> int:
     from data_synth.dataset import Dataset
     from data_synth.stats import dynamics_table
 
@@ -93,7 +110,7 @@ def demo(out: Path) -> int:
     t0 = time.perf_counter()
     preset = "tiny" if fast_mode() else "tutorial"
     print(f"[1/4] dataset '{preset}'")
-    ds = Dataset(preset)
+    ds = Dataset(preset, data_root)
     print(f"      {ds}")
     for split, clips in ds.splits.items():
         print(f"      {split:13s} {sum(c.n_frames for c in clips):5d} frames in {len(clips)} clips")
@@ -101,7 +118,7 @@ def demo(out: Path) -> int:
 
     if fast_mode():
         print("[2/4] fast mode: training the 'tiny' config on the spot (seconds)")
-        ckpt = train(get_config("tiny"), out=out / "run_tiny", restart=True)
+        ckpt = train(get_config("tiny"), out / "run_tiny", dataset_root=data_root, restart=True)
         model, meta = load_model(ckpt, ds)
     else:
         print("[2/4] the shipped tutorial model")
@@ -151,20 +168,30 @@ def demo(out: Path) -> int:
     return 0
 
 
-def evaluate_command(out: Path, resolution: int | None, max_rollouts: int | None) -> int:
+def evaluate_command(
+    out: Path,
+    resolution: int | None,
+    max_rollouts: int | None,
+    data_root: Path | None = None,
+    steps: list[int] | None = None,
+) -> int:
     from data_synth.dataset import Dataset
 
     from .evaluate import STEPS, Reference, evaluate
     from .pretrained import SHIPPED_NAMES, load_shipped
 
+    checked = [("--resolution", resolution), ("--max-rollouts", max_rollouts)]
+    for option, value in checked + [("--steps", k) for k in steps or ()]:
+        if value is not None and value < 1:
+            raise UsageError(f"{option} must be at least 1, got {value}.")
     t0 = time.perf_counter()
-    ds = Dataset("tutorial")
+    ds = Dataset("tutorial", data_root)
     loaded = [load_shipped(name, ds) for name in SHIPPED_NAMES]
     models = [model for model, _ in loaded]
     subject = loaded[0][1]["config"]["subject"]
     tpl = ds.template(subject)
     fast = fast_mode()
-    steps = (1, 2, 4, 8) if fast else STEPS
+    steps = tuple(steps) if steps else (1, 2, 4, 8) if fast else STEPS
     resolution = resolution or (64 if fast else 128)
     max_rollouts = max_rollouts or (2 if fast else None)
     predictors = [Reference("template", tpl), Reference("hold", tpl), *models[::-1]]
@@ -181,6 +208,103 @@ def evaluate_command(out: Path, resolution: int | None, max_rollouts: int | None
     paths = result.write(out)
     print(f"wrote {', '.join(str(p) for p in paths)} in {time.perf_counter() - t0:.0f} s")
     return 0
+
+
+def _same_export(target: Path, state: dict, log_csv: Path) -> bool:
+    """Whether ``target`` (with its .json and log beside it) is what exporting the checkpoint
+    ``state`` writes: the same weights, config, data, code and training log."""
+    import torch
+
+    from .pretrained import training_log
+    from .train import CheckpointError, load_checkpoint
+
+    info_path = target.with_suffix(".json")
+    if not (target.exists() and info_path.exists()):
+        return False
+    try:
+        shipped = load_checkpoint(target)
+        info = json.loads(info_path.read_text())
+    except (CheckpointError, ValueError):
+        return False
+    log = training_log(target)
+    if log_csv.exists() and not (log.exists() and log.read_bytes() == log_csv.read_bytes()):
+        return False
+    keys = ("config", "stage", "iteration", "seconds", "dataset", "template", "code_version")
+    if any(shipped.get(k) != state.get(k) for k in keys):
+        return False
+    weights, exported = state["model"], shipped.get("model", {})
+    if weights.keys() != exported.keys():
+        return False
+    if not all(torch.equal(weights[k], exported[k]) for k in weights):
+        return False
+    # the .json is the metadata of this very file, not of an export cut short before it
+    return json.dumps(info.get("metadata"), sort_keys=True) == json.dumps(
+        shipped.get("metadata"), sort_keys=True
+    )
+
+
+def export_command(
+    checkpoint: Path, out: Path | None, data_root: Path | None, force: bool = False
+) -> int:
+    from .pretrained import SHIPPED_NAMES, export_model, shipped_path
+    from .train import load_checkpoint
+
+    state = load_checkpoint(checkpoint)
+    name = state["config"]["name"]
+    if out is None and name not in SHIPPED_NAMES:
+        raise UsageError(
+            f"the config '{name}' of {checkpoint} has no shipped model (those are "
+            f"{list(SHIPPED_NAMES)}): pass --out FILE.pt."
+        )
+    target = Path(out) if out is not None else shipped_path(name)
+    if not force and _same_export(target, state, Path(checkpoint).parent / "log.csv"):
+        print(
+            f"{target} is already the export of {checkpoint} (same weights, config, data, code "
+            "and log); nothing to do (--force exports it again)."
+        )
+        return 0
+    path = export_model(checkpoint, target, dataset_root=data_root)
+    print(f"wrote {path} and {path.with_suffix('.json')}")
+    print(json.dumps(json.loads(path.with_suffix(".json").read_text())["metadata"], indent=1))
+    return 0
+
+
+class UsageError(ValueError):
+    """A command-line value that does not fit: the message names it and the valid ones."""
+
+
+def _choose(option: str, value: str, choices, what: str) -> None:
+    if value not in choices:
+        raise UsageError(f"{option} must be one of {list(choices)} ({what}), got {value!r}.")
+
+
+def _check_device(device: str) -> None:
+    import torch
+
+    kind = device.split(":")[0]
+    if kind not in ("cpu", "cuda", "mps"):
+        raise UsageError(f"--device must be cpu, cuda (or cuda:N) or mps, got {device!r}.")
+    available = {
+        "cpu": True,
+        "cuda": torch.cuda.is_available(),
+        "mps": torch.backends.mps.is_available(),
+    }
+    if not available[kind]:
+        raise UsageError(
+            f"--device {device}: this PyTorch sees no {kind} device here; use --device cpu "
+            f"(or install a PyTorch build for {kind})."
+        )
+
+
+def report(err: BaseException, prog: str, paths: str) -> int:
+    """One line on stderr for a user's mistake (no traceback); the exit status, 2.
+    paths: the options that name files, for the hint after a file-system error."""
+    if isinstance(err, OSError) and err.filename:
+        message = f"cannot use {err.filename}: {err.strerror}; check {paths}."
+    else:
+        message = " ".join(str(err).split())
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return 2
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -200,7 +324,6 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--device", default="cpu", help="cpu, cuda or mps")
     t.add_argument("--out", type=Path, default=None, help="run folder (default runs/CONFIG)")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
-    t.add_argument("--data-root", type=Path, default=None, help="where the datasets live")
 
     r = sub.add_parser("rollout", help="roll a model out on a sequence; PLY meshes and a GIF")
     r.add_argument("--checkpoint", type=Path, default=None, help="default: the shipped model")
@@ -214,34 +337,66 @@ def main(argv: list[str] | None = None) -> int:
     e = sub.add_parser("export-model", help="evaluate a finished run and write the shipped file")
     e.add_argument("checkpoint", type=Path)
     e.add_argument("--out", type=Path, default=None, help="default: the shipped model's path")
+    e.add_argument("--force", action="store_true", help="export even when already exported")
 
     v = sub.add_parser("evaluate", help="every shipped model beside Template and Hold")
     v.add_argument("--out", type=Path, default=Path("outputs/evaluate"))
     v.add_argument("--resolution", type=int, default=None, help="marching-cubes grid")
     v.add_argument("--max-rollouts", type=int, default=None, help="per split (a quick look)")
+    v.add_argument(
+        "--steps",
+        type=int,
+        nargs="+",
+        default=None,
+        help="rollout lengths (default: 1 2 4 8 30; in fast mode 1 2 4 8)",
+    )
+    for p in (d, t, r, e, v):
+        p.add_argument(
+            "--data-root", "--root", dest="data_root", type=Path, default=None,
+            help="where the datasets live (default: $AUTOAVATAR_DATA or data/)",
+        )  # fmt: skip
     args = parser.parse_args(argv)
+    from data_synth.dataset import DatasetError
 
+    from .train import CheckpointError
+
+    try:
+        return _run(args)
+    except (CheckpointError, DatasetError, ValueError, OSError) as err:  # a user's mistake
+        return report(err, parser.prog, "--checkpoint, --out and --data-root")
+
+
+def _run(args) -> int:
     if args.command == "demo":
-        return demo(args.out)
+        return demo(args.out, args.data_root)
     if args.command == "train":
         from .train import train
 
-        path = train(args.config, args.out, args.device, args.data_root, args.restart)
-        print(f"checkpoint: {path}")
+        _check_device(args.device)
+        checkpoint = (args.out or Path("runs") / args.config) / "checkpoint.pt"
+        before = checkpoint.stat().st_mtime_ns if checkpoint.exists() else None
+        try:
+            path = train(args.config, args.out, args.device, args.data_root, args.restart)
+        except KeyboardInterrupt:
+            print(
+                f"interrupted: the same command resumes from the last checkpoint ({checkpoint})",
+                file=sys.stderr,
+            )
+            return 130
+        if path.stat().st_mtime_ns != before:  # trained (a finished run said so instead)
+            print(f"checkpoint: {path}")
         return 0
     if args.command == "rollout":
+        _check_device(args.device)
         return rollout_command(
             args.checkpoint, args.motion, args.start, args.frames, args.resolution, args.out,
-            args.device,
+            args.device, args.data_root,
         )  # fmt: skip
     if args.command == "evaluate":
-        return evaluate_command(args.out, args.resolution, args.max_rollouts)
-    from .pretrained import export_model
-
-    path = export_model(args.checkpoint, args.out)
-    print(f"wrote {path} and {path.with_suffix('.json')}")
-    print(json.dumps(json.loads(path.with_suffix(".json").read_text())["metadata"], indent=1))
-    return 0
+        return evaluate_command(
+            args.out, args.resolution, args.max_rollouts, args.data_root, args.steps
+        )
+    return export_command(args.checkpoint, args.out, args.data_root, args.force)
 
 
 if __name__ == "__main__":

@@ -123,7 +123,8 @@ def learner_notebook(nb: nbformat.NotebookNode, path: str = "notebook") -> nbfor
         0,
         nbformat.v4.new_markdown_cell(
             "*Learner version.* Each exercise below raises `NotImplementedError` until you "
-            "write it; the cell after it checks your answer."
+            "write it; the cell after it checks your answer.",
+            id="learner-version",  # not a random one: building twice writes the same bytes
         ),
     )
     return nb

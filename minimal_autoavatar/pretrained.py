@@ -24,6 +24,7 @@ Notebooks 05-07, ``python -m minimal_autoavatar demo`` and ``evaluate`` load the
 from __future__ import annotations
 
 import json
+import os
 import platform
 import shutil
 import time
@@ -128,9 +129,14 @@ def export_model(checkpoint, out=None, dataset_root=None, progress: bool = True)
     shipped.update(format=CHECKPOINT_FORMAT, metadata=metadata)
     save_checkpoint(out, shipped)
     info = {k: shipped[k] for k in ("config", "dataset", "template", "code_version", "metadata")}
-    out.with_suffix(".json").write_text(json.dumps(info, indent=1) + "\n")
+    # each file written beside its place and renamed into it: never half a file
+    tmp = out.with_name(out.stem + ".json.tmp")
+    tmp.write_text(json.dumps(info, indent=1) + "\n")
+    os.replace(tmp, out.with_suffix(".json"))
     if log_csv.exists():  # the loss curves of the shipped model, for notebook 05
-        shutil.copyfile(log_csv, training_log(out))
+        tmp = out.with_name(out.stem + "_log.csv.tmp")
+        shutil.copyfile(log_csv, tmp)
+        os.replace(tmp, training_log(out))
     return out
 
 

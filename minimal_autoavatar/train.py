@@ -546,6 +546,15 @@ def read_log(path: Path) -> list[dict]:
 LOG_FIELDS = ("stage", "iteration", *LOSS_NAMES, "lr", "seconds")
 
 
+def _same_config(recorded: dict, config: TrainConfig) -> bool:
+    """Whether a checkpoint's config is ``config``; a field added since, at its default,
+    changes nothing (a checkpoint written before it existed resumes)."""
+    try:
+        return TrainConfig.from_dict(recorded) == config
+    except (TypeError, KeyError, ValueError):  # a field removed or renamed since
+        return False
+
+
 def train(
     config: TrainConfig | str,
     out: str | Path | None = None,
@@ -577,7 +586,7 @@ def train(
     optimizer = torch.optim.Adam(model.parameters(), lr=config.stages[0].lr)
     if ckpt_path.exists() and not restart:
         state = load_checkpoint(ckpt_path, map_location=torch_device)
-        if state["config"] != config.to_dict():
+        if not _same_config(state["config"], config):
             raise CheckpointError(
                 f"{ckpt_path} belongs to another configuration than '{config.name}' as it is "
                 "now; pass restart=True (--restart) to start over, or another out folder."
