@@ -1,7 +1,7 @@
 # Two entry points for a fresh machine (see README.md):
 #   make demo   set up .venv, build the tutorial dataset, run the tutorial pipeline
 #   make test   set up .venv, build the tutorial dataset (the shipped model's data) if needed,
-#               run ruff, the unit tests, every notebook (nbval) and the learner-notebook
+#               run ruff, the unit tests, every notebook (twice) and the learner-notebook
 #               check, in fast mode
 #   make lab    the same .venv with the lab extras, the tutorial dataset, then JupyterLab
 #               at the first notebook
@@ -9,11 +9,16 @@
 #   make model      train the tutorial config and write the shipped model
 #   make baselines  the same for the two pose-only models of Table 1 (Pose, Pose+dPose)
 #   make evaluate   every shipped model beside Template and Hold (outputs/evaluate)
+# model and baselines are safe to repeat: a finished run says so and is kept, an interrupted
+# one resumes, and an export already made from the same checkpoint is kept; RESTART=1 trains
+# from scratch (and so exports again), e.g. make model RESTART=1.
 # TORCH picks the PyTorch wheel, e.g. make test TORCH=torch==2.13.0
 PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch>=2.2
+RESTART ?=
 BIN := $(VENV)/bin
+TRAIN_FLAGS := $(if $(filter 1 yes true,$(RESTART)),--restart)
 
 .PHONY: setup data demo test model baselines evaluate lab
 
@@ -36,17 +41,15 @@ demo: setup
 test: data
 	$(BIN)/python -m ruff check .
 	$(BIN)/python -m ruff format --check .
-	AUTOAVATAR_FAST=1 $(BIN)/python -m pytest --nbval-lax \
-		--nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600 \
-		tests notebooks
+	AUTOAVATAR_FAST=1 $(BIN)/python -m pytest tests
 
 model: data
-	$(BIN)/python -m minimal_autoavatar train --config tutorial --restart
+	$(BIN)/python -m minimal_autoavatar train --config tutorial $(TRAIN_FLAGS)
 	$(BIN)/python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
 
 baselines: data
 	for c in tutorial_pose tutorial_pose_dpose; do \
-		$(BIN)/python -m minimal_autoavatar train --config $$c --restart && \
+		$(BIN)/python -m minimal_autoavatar train --config $$c $(TRAIN_FLAGS) && \
 		$(BIN)/python -m minimal_autoavatar export-model runs/$$c/checkpoint.pt || exit 1; \
 	done
 
