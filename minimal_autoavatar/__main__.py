@@ -336,7 +336,6 @@ def main(argv: list[str] | None = None) -> int:
 
     h = sub.add_parser("heights", help="compute or verify the signed heights of a preset")
     h.add_argument("--preset", default="tutorial", help="a data_synth preset")
-    h.add_argument("--data-root", type=Path, default=None, help="where the datasets live")
 
     from .train import CONFIGS
 
@@ -371,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="rollout lengths (default: 1 2 4 8 30; in fast mode 1 2 4 8)",
     )
-    for p in (d, t, r, e, v):
+    for p in (d, h, t, r, e, v):
         p.add_argument(
             "--data-root", "--root", dest="data_root", type=Path, default=None,
             help="where the datasets live (default: $AUTOAVATAR_DATA or data/)",

@@ -123,11 +123,21 @@ def test_export_names_the_valid_values(option, value, expected, tiny_root, tmp_p
 
 
 def test_every_method_command_takes_root(capsys):
-    for command in ("demo", "train", "rollout", "export-model", "evaluate"):
+    for command in ("demo", "heights", "train", "rollout", "export-model", "evaluate"):
         with pytest.raises(SystemExit) as exit_:
             cli([command, "--help"])
         assert exit_.value.code == 0
         assert "--data-root DATA_ROOT, --root DATA_ROOT" in capsys.readouterr().out, command
+
+
+def test_heights_refuses_an_unknown_preset_and_verifies_a_built_cache(tiny_root, capsys):
+    assert cli(["heights", "--preset", "huge"]) == 2
+    assert "preset must be one of" in _error(capsys, METHOD)
+    assert cli(["heights", "--preset", "tiny", "--root", str(tiny_root)]) == 0
+    capsys.readouterr()
+    assert cli(["heights", "--preset", "tiny", "--root", str(tiny_root)]) == 0  # twice
+    out = capsys.readouterr().out
+    assert "signed heights of 'tiny': up to date" in out and "(verified)" in out
 
 
 def test_train_refuses_a_changed_config_an_unknown_one_and_a_missing_device(tiny_run, capsys):
