@@ -22,6 +22,7 @@ surface.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -204,7 +205,9 @@ def write_rollout(
 ) -> list[Path]:
     """PLY files ``frame_XXXX.ply`` of the predicted meshes, and ``rollout.gif``: the
     rollout beside the true surface (truth (n, V, 3) with the template's faces) when given.
-    Returns the written paths."""
+    Every file is written beside its final name and renamed into place, and the frames of an
+    earlier rollout in ``out`` that this one does not have are removed, so the folder holds
+    one rollout, whole. Returns the written paths."""
     import trimesh
 
     from minimal_autoavatar import viz
@@ -216,13 +219,20 @@ def write_rollout(
     paths = []
     for a, (v, f) in zip(result.frames, result.meshes, strict=True):
         p = out / f"frame_{a:04d}.ply"
-        trimesh.Trimesh(v, f, process=False).export(p)
+        tmp = p.with_suffix(".tmp.ply")
+        trimesh.Trimesh(v, f, process=False).export(tmp)
+        os.replace(tmp, p)
         paths.append(p)
+    for old in set(out.glob("frame_*.ply")) - set(paths):  # an earlier, longer rollout's
+        old.unlink()
     sequences, faces_list = [list(result.meshes)], [None]
     titles = ["rollout (prediction)"]
     if truth is not None:
         sequences.append(np.asarray(truth))
         faces_list.append(faces)
         titles.append("true surface")
-    paths.append(viz.animate(sequences, faces_list, out / "rollout.gif", fps=fps, titles=titles))
+    gif = out / "rollout.gif"
+    tmp = viz.animate(sequences, faces_list, out / "rollout.tmp.gif", fps=fps, titles=titles)
+    os.replace(tmp, gif)
+    paths.append(gif)
     return paths

@@ -190,6 +190,9 @@ def test_rollout_twice_writes_the_same_meshes(root, run_dir, tmp_path, capsys):
     assert sorted(first) == ["frame_0010.ply", "frame_0011.ply", "frame_0012.ply", "rollout.gif"]
     assert cli(argv) == 0
     assert _bytes(_files(tmp_path)) == _bytes(first)
+    # a shorter rollout into the same folder leaves no frame of the longer one behind
+    assert cli([*argv[:7], "--frames", "2", *argv[9:]]) == 0
+    assert sorted(_files(tmp_path)) == ["frame_0010.ply", "frame_0011.ply", "rollout.gif"]
 
 
 def test_demo_twice_writes_the_same_rollout(root, tmp_path, capsys):
