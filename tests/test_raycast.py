@@ -1,4 +1,4 @@
-"""minimal_autoavatar.raycast against trimesh's own ray casting, on a sphere, a torus, the
+"""geometry3d.raycast against trimesh's own ray casting, on a sphere, a torus, the
 posed body and a raw scan (overlapping sheets, holes, flying pixels)."""
 
 import numpy as np
