@@ -30,10 +30,13 @@ def _rows(markdown: str) -> dict[str, list[str]]:
 def _resolve(name: str, path: str) -> None:
     target = (ROOT / "notebooks" / path).resolve()
     assert target.is_file(), f"{path} does not exist"
-    package = target.parent.name
     module_name, *attrs = name.split(".")
-    assert target.stem == module_name, f"{name} links to {path}"
-    obj = importlib.import_module(f"{package}.{module_name}")
+    if target.name == "__init__.py":  # a package: geometry3d.quat_mul -> geometry3d/__init__.py
+        assert target.parent.name == module_name, f"{name} links to {path}"
+        obj = importlib.import_module(module_name)
+    else:
+        assert target.stem == module_name, f"{name} links to {path}"
+        obj = importlib.import_module(f"{target.parent.name}.{module_name}")
     for attr in attrs:
         fields = getattr(obj, "__dataclass_fields__", {})
         assert hasattr(obj, attr) or attr in fields, f"{name}: {path} defines no {attr}"
