@@ -3,9 +3,10 @@
 Per frame the world's build casts (1) the cameras' rays at the true surface, first hits only
 (`raycast.first_hits`, template topology, so its face tuples are cached), and the method's
 training targets (`minimal_autoavatar.targets`) cast (2) one ray per template vertex along
-its normal through the raw scan mesh, every crossing within the height range (`raycast.all_hits` with ``max_distance`` = h_max - h_min + 1 cm, a new mesh every
-frame). trimesh (``mesh.ray.intersects_id``, embree backend) does the same with a new
-``Trimesh`` per call. The script checks that the answers agree (identical for first hits and
+its normal through the raw scan mesh, every crossing within the height range
+(`raycast.all_hits` with ``max_distance`` = h_max - h_min + 1 cm, a new mesh every frame).
+trimesh (``mesh.ray.intersects_id``, embree backend) does the same with a new ``Trimesh``
+per call. The script checks that the answers agree (identical for first hits and
 for all hits without a limit; with the limit, every crossing up to it) and prints the median
 of a few runs, in milliseconds, on frames of the tutorial dataset.
 
