@@ -313,17 +313,6 @@ def _check_device(device: str) -> None:
         )
 
 
-def report(err: BaseException, prog: str, paths: str) -> int:
-    """One line on stderr for a user's mistake (no traceback); the exit status, 2.
-    paths: the options that name files, for the hint after a file-system error."""
-    if isinstance(err, OSError) and err.filename:
-        message = f"cannot use {err.filename}: {err.strerror}; check {paths}."
-    else:
-        message = " ".join(str(err).split())
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    return 2
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m minimal_autoavatar",
@@ -376,6 +365,7 @@ def main(argv: list[str] | None = None) -> int:
             help="where the datasets live (default: $AUTOAVATAR_DATA or data/)",
         )  # fmt: skip
     args = parser.parse_args(argv)
+    from data_synth.__main__ import report  # the world's: one line on stderr, exit 2
     from data_synth.dataset import DatasetError
 
     from .train import CheckpointError
