@@ -509,6 +509,12 @@ def _check(preset: str, root, check_hashes: bool) -> tuple[list[str], dict[str, 
     files = manifest.get("files", {})
     if set(files) != expected:
         problems.append("the manifest lists other files than the preset has")
+    return problems, check_files(folder, files, check_hashes)
+
+
+def check_files(folder: Path, files: dict, check_hashes: bool = True) -> dict[str, str]:
+    """{file: its problem} for the files of a manifest ({relative path: {"bytes", "sha256"}})
+    under ``folder`` that are missing, of another size or (check_hashes) other bytes."""
     broken = {}
     for rel, meta in files.items():
         p = folder / rel
@@ -519,7 +525,7 @@ def _check(preset: str, root, check_hashes: bool) -> tuple[list[str], dict[str, 
             broken[rel] = f"{rel} has {size} bytes, expected {meta['bytes']} (truncated?)"
         elif check_hashes and _sha256(p) != meta["sha256"]:
             broken[rel] = f"{rel} does not match its sha256 (corrupt or modified)"
-    return problems, broken
+    return broken
 
 
 def verify(preset: str, root: str | Path | None = None, check_hashes: bool = True) -> list[str]:

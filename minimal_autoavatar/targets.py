@@ -41,6 +41,7 @@ from data_synth.dataset import (
     _single_threaded,
     _single_threaded_children,
     _usable_cores,
+    check_files,
 )
 from minimal_autoavatar.observer import H_MAX, H_MIN, signed_heights_from_mesh
 
@@ -126,16 +127,7 @@ def check(dataset: Dataset, check_hashes: bool = True) -> tuple[list[str], dict[
     files = manifest.get("files", {})
     if set(files) != {rel for *_, rel in _files(dataset)}:
         problems.append("the manifest lists other files than the dataset has")
-    broken = {}
-    for rel, meta in files.items():
-        p = folder(dataset) / rel
-        if not p.exists():
-            broken[rel] = f"{rel} is missing"
-        elif p.stat().st_size != meta["bytes"]:
-            broken[rel] = f"{rel} has {p.stat().st_size} bytes, expected {meta['bytes']}"
-        elif check_hashes and _sha256(p) != meta["sha256"]:
-            broken[rel] = f"{rel} does not match its sha256 (corrupt or modified)"
-    return problems, broken
+    return problems, check_files(folder(dataset), files, check_hashes)
 
 
 def build(
