@@ -6,18 +6,22 @@ the decoder's prior sits at the last heights plus that change (``predict_change`
 network is Hold); the history's missing heights are filled (``fill_holes``); the prior
 heights, not those measured on the predicted SDF, are fed back (``feed_back_prior``); the
 model is trained on the heights read along the observer rays (losses "prior" and "sdf")
-instead of Eq. (3) ("igr"), from histories corrupted by noise (``history_noise``); and a
-last stage trains on its own 2-step rollouts. One lever that was tried and is not shipped
-is measured too: a further stage on the model's own 3-step rollouts (``StageConfig.unroll``,
-the pushforward). Each variant below
-trains on the tutorial dataset from scratch for a fraction of the tutorial budget
-(``--scale``, default 0.25 of the iterations of each stage), and all are evaluated side by
-side with Hold by `evaluate.evaluate` in heights space (no meshes): the heights read back
-from the predicted SDF after 1, 8 and 30 rollout steps against the scan's and the true
-surface's heights, both splits, and the effect of a static history (H_t repeated, zero
-derivatives) on the 1-step error of the soft regions.
+instead of Eq. (3) ("igr"), from histories corrupted by noise (``history_noise``); a third
+stage trains on its own 2-step rollouts. Two levers that were tried and are not shipped are
+measured too: a further stage on the model's own 3-step rollouts (``StageConfig.unroll``, the
+pushforward), and (``--own-rollouts``, added to every variant's recipe) two stages without
+noise on its own 6-step rollouts of the prior heights, then one step through the SDF
+(OWN_ROLLOUT_STAGES). Each variant below trains on the tutorial dataset
+from scratch for a fraction of the tutorial budget (``--scale``, default 0.25 of the
+iterations of each stage), and all are evaluated side by side with Hold by
+`evaluate.evaluate` in heights space (no meshes): the heights read back from the predicted
+SDF after 1, 8 and 30 rollout steps against the scan's and the true surface's heights, both
+splits; how the 8-step rollouts move (the correlation with the true soft tissue's changes and
+the fraction of sign flips, `evaluate.dynamics_stats`); and the effect of a static history
+(H_t repeated, zero derivatives) on the 1-step error of the soft regions.
 
-    python benchmarks/ablation.py [--scale 0.25] [--variants all] [--out outputs/ablation]
+    python benchmarks/ablation.py [--scale 0.25] [--variants all] [--own-rollouts]
+        [--out outputs/ablation]
 """
 
 from __future__ import annotations
@@ -37,11 +41,25 @@ from minimal_autoavatar.train import StageConfig, get_config, load_model, train
 SPLITS = ("interpolation", "extrapolation")
 
 
-def variants(scale: float) -> dict[str, object]:
-    """name -> TrainConfig: the tutorial recipe and one change at a time."""
+# Tried and not shipped: after the recipe's stages, without history noise, the prior heights
+# trained on the model's own 6-step rollouts (cheap: no decoder), then one step through the
+# SDF to realign the decoder with that prior. It makes rollouts smooth (a model that has only
+# seen noisy histories learns to average them, and that average, fed its own smooth heights,
+# zigzags) but they drift further over 30 steps (README, notebook 05).
+OWN_ROLLOUT_STAGES = (
+    StageConfig(250, 1e-4, TUTORIAL_STAGE1, rollout=6, losses=("prior",)),
+    StageConfig(300, 5e-5, TUTORIAL_STAGE1, losses=("prior", "sdf")),
+)
+
+
+def variants(scale: float, own_rollouts: bool = False) -> dict[str, object]:
+    """name -> TrainConfig: the tutorial recipe and one change at a time; with
+    ``own_rollouts``, every variant's recipe ends with OWN_ROLLOUT_STAGES."""
     base = get_config("tutorial")
+    extra = OWN_ROLLOUT_STAGES if own_rollouts else ()
     stages = tuple(
-        dataclasses.replace(s, iterations=max(1, round(scale * s.iterations))) for s in base.stages
+        dataclasses.replace(s, iterations=max(1, round(scale * s.iterations)))
+        for s in (*base.stages, *extra)
     )
     full = dataclasses.replace(base, stages=stages, checkpoint_every=10_000)
     heights_tf = stages[:2]  # teacher forcing only: the stages before the rollout stage
@@ -50,7 +68,7 @@ def variants(scale: float) -> dict[str, object]:
     noise = stages[0].history_noise
     return {
         "tutorial recipe": full,
-        "no rollout stage": dataclasses.replace(full, stages=heights_tf),
+        "no rollout stages (teacher forcing only)": dataclasses.replace(full, stages=heights_tf),
         "no sdf term (prior only)": dataclasses.replace(
             full, stages=(dataclasses.replace(stages[0], iterations=n_tf),)
         ),
@@ -92,10 +110,13 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scale", type=float, default=0.25, help="of each stage's iterations")
     parser.add_argument("--variants", nargs="*", default=None, help="names (default: all)")
+    parser.add_argument(
+        "--own-rollouts", action="store_true", help="end every recipe with OWN_ROLLOUT_STAGES"
+    )
     parser.add_argument("--out", type=Path, default=Path("outputs/ablation"))
     args = parser.parse_args(argv)
     ds = Dataset("tutorial")
-    configs = variants(args.scale)
+    configs = variants(args.scale, args.own_rollouts)
     names = args.variants or list(configs)
     subject = configs[names[0]].subject
     models, rows = [], []
@@ -114,8 +135,8 @@ def main(argv=None) -> int:
     lines = [
         "| variant | iterations | train wall / CPU (s) | split | 1 step vs scan (mm) | 1 step vs "
         "true (mm) | 8 steps vs true (mm) | 30 steps vs true (mm) | static history, soft 1 step "
-        "(mm) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "(mm) | 8-step correlation | 8-step sign flips |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     tpl = ds.template(subject)
     steps = (1, 8, 30)
@@ -126,16 +147,23 @@ def main(argv=None) -> int:
             lines.append(
                 f"| {name} | - | - | {split} | {result.value(name, split, 1, 'heights_mm'):.2f} | "
                 + " | ".join(f"{result.value(name, split, k, 'oracle_mm'):.2f}" for k in steps)
-                + " | - |"
+                + " | - | - | - |"
             )
+        truth = next(d for d in result.dynamics if d["predictor"] == "true surface")
+        lines.append(
+            f"| true surface | - | - | {split} | - | - | - | - | - | {truth['corr']:.2f} | "
+            f"{100 * truth['flips']:.0f} % |"
+        )
         for model, row in zip(models, rows, strict=True):
             r = evaluate([model], ds, subject, (split,), steps=steps, resolution=None)
             v = model.config.variant
+            dyn = next(d for d in r.dynamics if d["predictor"] == v)
             lines.append(
                 f"| {row[0]} | {row[1]} | {row[2]:.0f} / {row[3]:.0f} | {split} | "
                 f"{r.value(v, split, 1, 'heights_mm'):.2f} | "
                 + " | ".join(f"{r.value(v, split, k, 'oracle_mm'):.2f}" for k in steps)
-                + f" | {row[4 + split_i]:+.2f} |"
+                + f" | {row[4 + split_i]:+.2f} | "
+                + f"{dyn['corr']:.2f} | {100 * dyn['flips']:.0f} % |"
             )
     table = "\n".join(lines) + "\n"
     print(table)

@@ -36,7 +36,9 @@ renamed into place, so an interrupted run never leaves a corrupt checkpoint), ``
 (one row per iteration), ``heights.csv`` (every ``checkpoint_every`` iterations, the heights
 error on training and held-out frames, `monitor_heights`) and ``config.json``. Running the
 same config again resumes from the checkpoint, and says so when the run has finished; a
-checkpoint of another config or dataset is refused with a message.
+finished run whose config has since gained stages after its own goes on with the new ones
+(the same computation as the longer config from scratch); a checkpoint of another config or
+dataset is refused with a message.
 
 Command line: ``python -m minimal_autoavatar train --config tutorial [--device cpu]``.
 """
@@ -620,6 +622,18 @@ def _same_config(recorded: dict, config: TrainConfig) -> bool:
         return False
 
 
+def _extended_by(state: dict, config: TrainConfig) -> bool:
+    """Whether a checkpoint finished every stage of its config and ``config`` is that config
+    with more stages after them (the run goes on with the new stages)."""
+    try:
+        recorded = TrainConfig.from_dict(state["config"])
+    except (TypeError, KeyError, ValueError):
+        return False
+    n = len(recorded.stages)
+    head = dataclasses.replace(config, stages=config.stages[:n])
+    return n < len(config.stages) and state["stage"] >= n and head == recorded
+
+
 def train(
     config: TrainConfig | str,
     out: str | Path | None = None,
@@ -651,7 +665,12 @@ def train(
     optimizer = torch.optim.Adam(model.parameters(), lr=config.stages[0].lr)
     if ckpt_path.exists() and not restart:
         state = load_checkpoint(ckpt_path, map_location=torch_device)
-        if not _same_config(state["config"], config):
+        if _extended_by(state, config):
+            print(
+                f"{ckpt_path} finished the first {state['stage']} stages of '{config.name}', "
+                f"which now has {len(config.stages)}: training the new ones."
+            )
+        elif not _same_config(state["config"], config):
             raise CheckpointError(
                 f"{ckpt_path} belongs to another configuration than '{config.name}' as it is "
                 "now; pass restart=True (--restart) to start over, or another out folder."

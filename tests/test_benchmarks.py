@@ -201,3 +201,40 @@ def test_notebook_times_runs_a_notebook_and_reads_its_cpu_time(tmp_path):
     nbformat.write(nb, fixture)
     with pytest.raises(RuntimeError, match="ZeroDivisionError"):
         times.time_notebook(fixture, fast=True, timeout=120)
+
+
+def test_ablation_variants_change_one_thing_each():
+    """benchmarks/ablation.py: the variants are the tutorial recipe scaled down, each changed
+    where its name says, and ``own_rollouts`` ends every recipe with OWN_ROLLOUT_STAGES (no
+    training here: the configs only)."""
+    import dataclasses
+
+    from minimal_autoavatar.train import get_config
+
+    spec = importlib.util.spec_from_file_location("ablation", ROOT / "benchmarks" / "ablation.py")
+    ablation = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ablation)
+    base = get_config("tutorial")
+    v = ablation.variants(0.25)
+    recipe = v["tutorial recipe"]
+    assert [s.iterations for s in recipe.stages] == [375, 125, 75]
+    assert [dataclasses.replace(s, iterations=0) for s in recipe.stages] == [
+        dataclasses.replace(s, iterations=0) for s in base.stages
+    ]
+    assert recipe.model == base.model
+    assert all(s.history_noise == 0 for s in v["no history noise"].stages)
+    assert v["no history noise"].model == base.model
+    assert not v["no prior feedback (the measured surface, as the paper)"].model.feed_back_prior
+    assert v["no rollout stages (teacher forcing only)"].stages == recipe.stages[:2]
+    assert not v["no hole filling"].model.fill_holes
+    assert v["IGR losses (Eq. 3) instead of heights"].stages[0].losses == ("igr",)
+    own = ablation.variants(0.25, own_rollouts=True)
+    assert set(own) == set(v)
+    for name, cfg in own.items():
+        if cfg.stages[: len(recipe.stages)] == recipe.stages:  # variants that keep the recipe
+            n = len(recipe.stages)
+            tail = cfg.stages[n : n + len(ablation.OWN_ROLLOUT_STAGES)]
+            assert [(s.rollout, s.losses, s.history_noise) for s in tail] == [
+                (s.rollout, s.losses, s.history_noise) for s in ablation.OWN_ROLLOUT_STAGES
+            ], name
+    assert [s.iterations for s in own["tutorial recipe"].stages] == [375, 125, 75, 62, 75]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import shutil
 
 import pytest
 import torch
@@ -126,6 +127,33 @@ def test_resuming_gives_the_uninterrupted_result(run, tmp_path):
         torch.testing.assert_close(got[k], want[k], rtol=0, atol=1e-6)
     with (tmp_path / "log.csv").open() as f:
         assert len(list(csv.DictReader(f))) == 8  # no duplicated rows
+
+
+def test_a_finished_run_goes_on_with_stages_added_to_its_config(run, tmp_path, capsys):
+    """A config that gains stages after the ones a run finished trains only the new ones, as
+    one run of the longer config from scratch would (the same weights, log and RNG)."""
+    path, out = run
+    cfg = TR.get_config("tiny")
+    extra = dataclasses.replace(cfg.stages[1], iterations=3, rollout=3, losses=("prior",))
+    longer = dataclasses.replace(cfg, stages=(*cfg.stages, extra))
+    shutil.copytree(out, tmp_path / "continued")
+    TR.train(longer, out=tmp_path / "continued", progress=False)
+    assert "finished the first 2 stages of 'tiny', which now has 3" in capsys.readouterr().out
+    TR.train(longer, out=tmp_path / "fresh", progress=False)
+    got, want = (torch.load(tmp_path / d / "checkpoint.pt") for d in ("continued", "fresh"))
+    assert got["stage"] == want["stage"] == 3
+    for k in want["model"]:
+        torch.testing.assert_close(got["model"][k], want["model"][k], rtol=0, atol=1e-6)
+    with (tmp_path / "continued" / "log.csv").open() as f:
+        assert [int(r["stage"]) for r in csv.DictReader(f)] == [1] * 6 + [2] * 2 + [3] * 3
+    # only appended stages: a changed earlier stage is another configuration
+    changed = dataclasses.replace(longer, stages=(extra, *cfg.stages))
+    with pytest.raises(TR.CheckpointError, match="another configuration"):
+        TR.train(changed, out=tmp_path / "continued", progress=False)
+    # and an unfinished run of the shorter config is not continued by the longer one
+    TR.train("tiny", out=tmp_path / "unfinished", progress=False, stop_after=3)
+    with pytest.raises(TR.CheckpointError, match="another configuration"):
+        TR.train(longer, out=tmp_path / "unfinished", progress=False)
 
 
 def test_interrupted_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
