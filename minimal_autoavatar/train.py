@@ -625,13 +625,9 @@ def _same_config(recorded: dict, config: TrainConfig) -> bool:
 def _extended_by(state: dict, config: TrainConfig) -> bool:
     """Whether a checkpoint finished every stage of its config and ``config`` is that config
     with more stages after them (the run goes on with the new stages)."""
-    try:
-        recorded = TrainConfig.from_dict(state["config"])
-    except (TypeError, KeyError, ValueError):
-        return False
-    n = len(recorded.stages)
+    n = len(state["config"].get("stages", ()))
     head = dataclasses.replace(config, stages=config.stages[:n])
-    return n < len(config.stages) and state["stage"] >= n and head == recorded
+    return n < len(config.stages) and state["stage"] >= n and _same_config(state["config"], head)
 
 
 def train(

@@ -5,6 +5,7 @@ notebook and refuses one that raises."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import sys
 from pathlib import Path
@@ -15,6 +16,8 @@ import pytest
 import torch
 import trimesh
 
+from minimal_autoavatar.train import get_config
+
 ROOT = Path(__file__).resolve().parent.parent
 _spec = importlib.util.spec_from_file_location(
     "observer_vs_grid", ROOT / "benchmarks" / "observer_vs_grid.py"
@@ -22,6 +25,14 @@ _spec = importlib.util.spec_from_file_location(
 bench = importlib.util.module_from_spec(_spec)
 sys.modules["observer_vs_grid"] = bench  # dataclasses look their module up
 _spec.loader.exec_module(bench)
+
+
+def _script(name: str):
+    """benchmarks/<name>.py, imported as a module."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def _sphere_frame(n: int = 300, radius: float = 0.31) -> bench.Frame:
@@ -151,11 +162,7 @@ def test_scan_heights_match_sdf_heights_on_a_synthetic_frame(tiny_frame):
 def test_raycast_benchmark_runs_and_checks_its_answers(monkeypatch, capsys):
     """benchmarks/raycast.py on two frames of the tiny dataset: its answers agree with
     trimesh's (the script asserts it) and it prints both timings."""
-    spec = importlib.util.spec_from_file_location(
-        "raycast_bench", ROOT / "benchmarks" / "raycast.py"
-    )
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _script("raycast")
     argv = ["raycast.py", "--preset", "tiny", "--frames", "2", "--repeats", "1"]
     monkeypatch.setattr(sys, "argv", argv)
     script.main()
@@ -167,11 +174,7 @@ def test_scan_resolution_benchmark_runs_and_measures(capsys):
     """benchmarks/scan_resolution.py on two frames of the tiny dataset at two image sizes:
     more pixels give more scan points, the heights on the scan stay within millimetres of
     the heights on the true surface, and every ray that finds the truth is counted."""
-    spec = importlib.util.spec_from_file_location(
-        "scan_resolution", ROOT / "benchmarks" / "scan_resolution.py"
-    )
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _script("scan_resolution")
     rows = script.main(
         ["--preset", "tiny", "--sizes", "48x36", "64x48", "--frames", "2", "--rounds", "1"]
     )
@@ -186,11 +189,7 @@ def test_scan_resolution_benchmark_runs_and_measures(capsys):
 
 
 def test_notebook_times_runs_a_notebook_and_reads_its_cpu_time(tmp_path):
-    spec = importlib.util.spec_from_file_location(
-        "notebook_times", ROOT / "benchmarks" / "notebook_times.py"
-    )
-    times = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(times)
+    times = _script("notebook_times")
     fixture = tmp_path / "nb" / "fx.ipynb"
     fixture.parent.mkdir()
     fixture.write_bytes((ROOT / "tests" / "fixtures" / "exercise_fixture.ipynb").read_bytes())
@@ -207,13 +206,7 @@ def test_ablation_variants_change_one_thing_each():
     """benchmarks/ablation.py: the variants are the tutorial recipe scaled down, each changed
     where its name says, and ``own_rollouts`` ends every recipe with OWN_ROLLOUT_STAGES (no
     training here: the configs only)."""
-    import dataclasses
-
-    from minimal_autoavatar.train import get_config
-
-    spec = importlib.util.spec_from_file_location("ablation", ROOT / "benchmarks" / "ablation.py")
-    ablation = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ablation)
+    ablation = _script("ablation")
     base = get_config("tutorial")
     v = ablation.variants(0.25)
     recipe = v["tutorial recipe"]
