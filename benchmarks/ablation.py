@@ -1,27 +1,25 @@
 """What each departure of the tutorial recipe buys: short trainings, one change at a time.
 
-The tutorial model (`train.CONFIGS["tutorial"]`) departs from the paper in six ways
+The tutorial model (`train.CONFIGS["tutorial"]`) departs from the paper in seven ways
 (`model.ModelConfig`, `train.StageConfig`): the encoder predicts a change of the heights and
 the decoder's prior sits at the last heights plus that change (``predict_change``: a zero
 network is Hold); the history's missing heights are filled (``fill_holes``); the prior
 heights, not those measured on the predicted SDF, are fed back (``feed_back_prior``); the
 model is trained on the heights read along the observer rays (losses "prior" and "sdf")
-instead of Eq. (3) ("igr"), from histories corrupted by noise (``history_noise``); a third
-stage trains on its own 2-step rollouts. Two levers that were tried and are not shipped are
-measured too: a further stage on the model's own 3-step rollouts (``StageConfig.unroll``, the
-pushforward), and (``--own-rollouts``, added to every variant's recipe) two stages without
-noise on its own 6-step rollouts of the prior heights, then one step through the SDF
-(OWN_ROLLOUT_STAGES). Each variant below trains on the tutorial dataset
-from scratch for a fraction of the tutorial budget (``--scale``, default 0.25 of the
-iterations of each stage), and all are evaluated side by side with Hold by
-`evaluate.evaluate` in heights space (no meshes): the heights read back from the predicted
-SDF after 1, 8 and 30 rollout steps against the scan's and the true surface's heights, both
-splits; how the 8-step rollouts move (the correlation with the true soft tissue's changes and
-the fraction of sign flips, `evaluate.dynamics_stats`); and the effect of a static history
-(H_t repeated, zero derivatives) on the 1-step error of the soft regions.
+instead of Eq. (3) ("igr"); the first stage sees histories corrupted by noise
+(``history_noise``); the second trains the prior heights on the model's own 6-step rollouts;
+the third trains the decoder alone (``frozen=("encoder",)``). The recipe shipped before
+(one step through the SDF and then 2-step rollouts, all from noisy histories) is a variant
+too. Each variant below trains on the tutorial dataset from scratch for a fraction of the
+tutorial budget (``--scale``, default 0.25 of the iterations of each stage), and all are
+evaluated side by side with Hold by `evaluate.evaluate` in heights space (no meshes): the
+heights read back from the predicted SDF after 1, 8 and 30 rollout steps against the scan's
+and the true surface's heights, both splits; how the 8-step rollouts move (the correlation
+with the true soft tissue's changes and the fraction of sign flips,
+`evaluate.dynamics_stats`); and the effect of a static history (H_t repeated, zero
+derivatives) on the 1-step error of the soft regions.
 
-    python benchmarks/ablation.py [--scale 0.25] [--variants all] [--own-rollouts]
-        [--out outputs/ablation]
+    python benchmarks/ablation.py [--scale 0.25] [--variants all] [--out outputs/ablation]
 """
 
 from __future__ import annotations
@@ -39,63 +37,51 @@ from minimal_autoavatar.model import model_config
 from minimal_autoavatar.train import StageConfig, get_config, load_model, train
 
 SPLITS = ("interpolation", "extrapolation")
+_HEIGHTS = ("prior", "sdf")  # the two heights terms (`train.StageConfig.losses`)
 
 
-# Tried and not shipped: after the recipe's stages, without history noise, the prior heights
-# trained on the model's own 6-step rollouts (cheap: no decoder), then one step through the
-# SDF to realign the decoder with that prior. It makes rollouts smooth (a model that has only
-# seen noisy histories learns to average them, and that average, fed its own smooth heights,
-# zigzags) but they drift further over 30 steps (README, notebook 05).
-OWN_ROLLOUT_STAGES = (
-    StageConfig(250, 1e-4, TUTORIAL_STAGE1, rollout=6, losses=("prior",)),
-    StageConfig(300, 5e-5, TUTORIAL_STAGE1, losses=("prior", "sdf")),
-)
-
-
-def variants(scale: float, own_rollouts: bool = False) -> dict[str, object]:
-    """name -> TrainConfig: the tutorial recipe and one change at a time; with
-    ``own_rollouts``, every variant's recipe ends with OWN_ROLLOUT_STAGES."""
+def variants(scale: float) -> dict[str, object]:
+    """name -> TrainConfig: the tutorial recipe and one change at a time, every stage's
+    iterations scaled by ``scale``. "The recipe before" is the one the pose-only models
+    still train with (`train._tutorial`)."""
     base = get_config("tutorial")
-    extra = OWN_ROLLOUT_STAGES if own_rollouts else ()
-    stages = tuple(
-        dataclasses.replace(s, iterations=max(1, round(scale * s.iterations)))
-        for s in (*base.stages, *extra)
-    )
+
+    def scaled(stages):
+        return tuple(
+            dataclasses.replace(s, iterations=max(1, round(scale * s.iterations))) for s in stages
+        )
+
+    stages = scaled(base.stages)
+    first, own, decoder = stages
     full = dataclasses.replace(base, stages=stages, checkpoint_every=10_000)
-    heights_tf = stages[:2]  # teacher forcing only: the stages before the rollout stage
-    n_tf = sum(s.iterations for s in heights_tf)
-    igr_its = max(1, n_tf // 4)  # an IGR iteration costs several heights ones
-    noise = stages[0].history_noise
+    n_enc = first.iterations + own.iterations
+    igr_its = max(1, n_enc // 4)  # an IGR iteration costs several heights ones
+    noise = first.history_noise
     return {
         "tutorial recipe": full,
-        "no rollout stages (teacher forcing only)": dataclasses.replace(full, stages=heights_tf),
-        "no sdf term (prior only)": dataclasses.replace(
-            full, stages=(dataclasses.replace(stages[0], iterations=n_tf),)
+        "no own-rollout stage": dataclasses.replace(full, stages=(first, decoder)),
+        "decoder stage trains the encoder too (prior + sdf)": dataclasses.replace(
+            full,
+            stages=(first, own, dataclasses.replace(decoder, frozen=(), losses=_HEIGHTS)),
         ),
         "no history noise": dataclasses.replace(
             full, stages=tuple(dataclasses.replace(s, history_noise=0.0) for s in stages)
+        ),
+        "the recipe before (1-step sdf, 2-step rollouts, all noisy)": dataclasses.replace(
+            full, stages=scaled(get_config("tutorial_pose").stages)
         ),
         "no prior feedback (the measured surface, as the paper)": dataclasses.replace(
             full, model=dataclasses.replace(full.model, feed_back_prior=False)
         ),
         "no hole filling": dataclasses.replace(
-            full,
-            stages=heights_tf,
-            model=dataclasses.replace(full.model, fill_holes=False),
+            full, model=dataclasses.replace(full.model, fill_holes=False)
         ),
         "no predicted change (sdf only, template prior)": dataclasses.replace(
             full,
             stages=(
-                StageConfig(n_tf, 3e-4, TUTORIAL_STAGE1, losses=("sdf",), history_noise=noise),
+                StageConfig(n_enc, 3e-4, TUTORIAL_STAGE1, losses=("sdf",), history_noise=noise),
             ),
             model=model_config("Ours", "tutorial", template_prior=True, fill_holes=True),
-        ),
-        "with a pushforward stage (unroll 3, not shipped)": dataclasses.replace(
-            full,
-            stages=(
-                *stages,
-                dataclasses.replace(stages[2], rollout=1, unroll=3),
-            ),
         ),
         "IGR losses (Eq. 3) instead of heights": dataclasses.replace(
             full,
@@ -110,13 +96,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scale", type=float, default=0.25, help="of each stage's iterations")
     parser.add_argument("--variants", nargs="*", default=None, help="names (default: all)")
-    parser.add_argument(
-        "--own-rollouts", action="store_true", help="end every recipe with OWN_ROLLOUT_STAGES"
-    )
     parser.add_argument("--out", type=Path, default=Path("outputs/ablation"))
     args = parser.parse_args(argv)
     ds = Dataset("tutorial")
-    configs = variants(args.scale, args.own_rollouts)
+    configs = variants(args.scale)
     names = args.variants or list(configs)
     subject = configs[names[0]].subject
     models, rows = [], []

@@ -14,17 +14,22 @@ Adam, batch size 1 (one frame of one sequence of the training split per iteratio
 learning rates of the paper for the ``paper`` config. Configurations (`CONFIGS`):
 
 * ``tiny``: the tiny dataset and a miniature network; a few seconds; for tests.
-* ``tutorial``: the tutorial dataset, the tutorial-size network, about 15 minutes on one
-  CPU core; the shipped model (``minimal_autoavatar/models/tutorial.pt``). Trained with the
-  paper's two stages and objective at this budget, the model lost to Hold (the last
-  heights, reposed) and ignored its history, so it departs from the paper (each departure
-  is measured by ``benchmarks/ablation.py``): the model predicts the change of the heights,
+* ``tutorial``: the tutorial dataset, the tutorial-size network, 10 minutes of iterations
+  on a 2-core CPU (15 with the export: README); the shipped model
+  (``minimal_autoavatar/models/tutorial.pt``). Trained with the paper's two stages and
+  objective at this budget, the model lost to Hold (the last heights, reposed) and ignored
+  its history, so it departs from the paper (each departure is measured by
+  ``benchmarks/ablation.py``): the model predicts the change of the heights,
   fills the history's holes and feeds back its prior heights (`model.ModelConfig`), and it
   is trained on the heights that the autoregression feeds back (`prior_heights_loss`,
-  `heights_loss`) instead of Eq. (3), from histories corrupted by noise (`history_noise`,
-  HISTORY_NOISE): stage 1 on the prior heights alone (no decoder: fast), stage 2 through
-  the SDF, stage 3 on its own 2-step rollouts, each at a learning rate that stays stable
-  (at 1e-3 the change channel's tanh saturated and never recovered).
+  `heights_loss`) instead of Eq. (3), in three stages: the prior heights one step ahead of
+  histories corrupted by noise (`history_noise`, HISTORY_NOISE: it learns to pull a drifting
+  history back; no decoder, fast); the prior heights on its own 6-step rollouts without
+  noise (a model that has only seen noisy histories averages them, and on its own smooth
+  history that average zigzags); then the decoder alone, the encoder frozen, learns to read
+  that prior back through the SDF (`heights_loss`), so the SDF stages do not undo what the
+  rollouts taught the encoder. Each stage runs at a learning rate that stays stable (at
+  1e-3 the change channel's tanh saturated and never recovered).
 * ``tutorial_pose``, ``tutorial_pose_dpose``: the pose-only baselines of Table 1, the same
   recipe, budget and data (their shipped files sit beside the tutorial model).
 * ``paper``: the paper's sizes, point counts, iterations and learning rates, on the
@@ -85,6 +90,7 @@ __all__ = [
     "Frames",
     "target_frames",
     "LOSSES",
+    "PARTS",
     "HEIGHT_OFFSETS",
     "prior_heights_loss",
     "heights_loss",
@@ -102,6 +108,8 @@ CHECKPOINT_FORMAT = 1
 LOSS_NAMES = ("L_s", "L_n", "L_igr", "L_o", "L_hp", "L_hs", "total")
 # What a stage can train on: Eq. (3), and the two terms of the heights loss (not in the paper)
 LOSSES = ("igr", "prior", "sdf")
+# The parts of the network (`model.AutoAvatar` attributes) a stage can leave untrained
+PARTS = ("encoder", "decoder")
 
 
 class CheckpointError(RuntimeError):
@@ -124,6 +132,13 @@ class StageConfig:
         2022): the trained steps then start from a history the model made itself, as in a
         rollout, at the cost of a forward pass and a heights search per unrolled step and
         no backward. Not in the paper; no effect on a pose-only model.
+    frozen: the parts of the network this stage does not train (`PARTS`): ("encoder",)
+        trains the decoder alone, to read back the prior heights that the encoder learnt in
+        the stages before without changing them (the encoder's features still feed it).
+        Not in the paper.
+    batch: frames per iteration (each its own `training_step`, the losses averaged before
+        one optimiser step): a less noisy gradient for the same number of steps, at about
+        ``batch`` times the cost. The paper's batch size is 1.
     history_noise: sigma, metres: the ground-truth history heights are corrupted by a
         random walk over its T frames, smooth over the body (`history_noise`), whose last
         frame has standard deviation sigma, before a step predicts from them (the noise
@@ -141,11 +156,20 @@ class StageConfig:
     heights_weight: float = 1.0
     unroll: int = 0
     history_noise: float = 0.0
+    batch: int = 1
+    frozen: tuple[str, ...] = ()
 
     def __post_init__(self):
-        if self.iterations < 0 or self.rollout < 1 or self.unroll < 0 or not self.lr > 0:
+        if (
+            self.iterations < 0
+            or self.rollout < 1
+            or self.unroll < 0
+            or self.batch < 1
+            or not self.lr > 0
+        ):
             raise ValueError(
-                f"StageConfig needs iterations >= 0, rollout >= 1 and lr > 0, got {self}."
+                f"StageConfig needs iterations >= 0, rollout >= 1, unroll >= 0, batch >= 1 and "
+                f"lr > 0, got {self}."
             )
         if not 0 <= self.history_noise < 0.02:
             raise ValueError(
@@ -155,6 +179,11 @@ class StageConfig:
         if not self.losses or any(x not in LOSSES for x in self.losses):
             raise ValueError(
                 f"StageConfig.losses must be a non-empty tuple of {LOSSES}, got {self.losses!r}."
+            )
+        if any(x not in PARTS for x in self.frozen) or set(self.frozen) == set(PARTS):
+            raise ValueError(
+                f"StageConfig.frozen must be a tuple of {PARTS} that leaves one part to train, "
+                f"got {self.frozen!r}."
             )
         if not self.heights_weight > 0:
             raise ValueError(f"StageConfig.heights_weight must be > 0, got {self.heights_weight}.")
@@ -185,7 +214,12 @@ class TrainConfig:
         d = dict(d)
         stages = tuple(
             StageConfig(
-                **{**s, "sampling": SamplingConfig(**s["sampling"]), "losses": tuple(s["losses"])}
+                **{
+                    **s,
+                    "sampling": SamplingConfig(**s["sampling"]),
+                    "losses": tuple(s["losses"]),
+                    "frozen": tuple(s.get("frozen", ())),
+                }
             )
             for s in d.pop("stages")
         )
@@ -207,21 +241,44 @@ HISTORY_NOISE = 0.0015
 
 
 def _tutorial(name: str, variant: str) -> TrainConfig:
-    """The tutorial recipe for one Table 1 variant: the same budget and data for each."""
+    """The tutorial recipe for one Table 1 variant: the same data and about the same budget for
+    each. A pose-only model has no state to roll out: an own-rollout stage is six frames
+    per step to it, and a decoder stage with a frozen encoder leaves its encoder, which must
+    learn the whole offset from the template, short of training (that recipe put both
+    pose-only models farther from the scans than the bare template), so the pose-only
+    variants keep the recipe shipped before, whose later stages train encoder and decoder
+    together."""
     noise = HISTORY_NOISE
+    model = model_config(
+        variant, "tutorial", predict_change=True, fill_holes=True, feed_back_prior=True
+    )
+    if not model.encoder.with_heights:
+        return TrainConfig(
+            name=name,
+            dataset="tutorial",
+            subject="B",
+            model=model,
+            stages=(
+                StageConfig(1500, 3e-4, TUTORIAL_STAGE1, losses=("prior",), history_noise=noise),
+                StageConfig(500, 1e-4, TUTORIAL_STAGE1, losses=_HEIGHTS, history_noise=noise),
+                StageConfig(
+                    300, 5e-5, TUTORIAL_STAGE2, rollout=2, losses=_HEIGHTS, history_noise=noise
+                ),
+            ),
+            checkpoint_every=100,
+        )
     return TrainConfig(
         name=name,
         dataset="tutorial",
         subject="B",
-        model=model_config(
-            variant, "tutorial", predict_change=True, fill_holes=True, feed_back_prior=True
-        ),
+        model=model,
         stages=(
+            # the prior heights, one step from noisy histories: the change, and a pull back
             StageConfig(1500, 3e-4, TUTORIAL_STAGE1, losses=("prior",), history_noise=noise),
-            StageConfig(500, 1e-4, TUTORIAL_STAGE1, losses=_HEIGHTS, history_noise=noise),
-            StageConfig(
-                300, 5e-5, TUTORIAL_STAGE2, rollout=2, losses=_HEIGHTS, history_noise=noise
-            ),
+            # the prior heights on the model's own 6-step rollouts, no noise: smooth rollouts
+            StageConfig(400, 1e-4, TUTORIAL_STAGE1, rollout=6, losses=("prior",)),
+            # the decoder alone learns to read that prior back through the SDF
+            StageConfig(600, 1e-4, TUTORIAL_STAGE1, losses=("sdf",), frozen=("encoder",)),
         ),
         checkpoint_every=100,
     )
@@ -484,9 +541,10 @@ def monitor_heights(model: AutoAvatar, dataset: Dataset, subject: str) -> dict[s
 
     On MONITOR_FRAMES frames spread over each split, one step from the scan's heights of the
     frames before: mean |h - h_scan| over the vertices outside FROZEN_PARTS whose scan
-    height was found, h read back from the predicted SDF by the observer-point search (what
-    the autoregression feeds back). The IGR losses can fall while this rises (the surface the
-    observer search reads back is not the one the losses reward): the log shows it.
+    height was found, h what the autoregression feeds back (`AutoAvatar.next_heights`: read
+    back from the predicted SDF by the observer-point search, or the prior heights with
+    ``ModelConfig.feed_back_prior``). The IGR losses can fall while this rises (the surface
+    the observer search reads back is not the one the losses reward): the log shows it.
     """
     from minimal_autoavatar.model import FROZEN_PARTS
 
@@ -505,7 +563,7 @@ def monitor_heights(model: AutoAvatar, dataset: Dataset, subject: str) -> dict[s
             H = scan_h[u - T : u] if model.uses_heights else None
             with torch.no_grad():
                 pred = model.predict(H, seq.fit_quats[u - T : u + 1], seq.fit_trans[u - T : u + 1])
-                h = model.heights_from_prediction(pred).cpu()
+                h = model.next_heights(pred).cpu()
             target = scan_h[u]
             ok = body.cpu() & ~missing_heights(target, model.config.h_min)
             errs.append(float((h - target).abs()[ok].mean()))
@@ -750,6 +808,8 @@ def train(
             pairs = frames.pairs(stage.unroll + stage.rollout)
             for group in optimizer.param_groups:
                 group["lr"] = stage.lr
+            for part in PARTS:  # a frozen part gets no gradient, so Adam leaves it as it is
+                getattr(model, part).requires_grad_(part not in stage.frozen)
             bar = tqdm(
                 total=stage.iterations,
                 initial=done,
@@ -764,11 +824,12 @@ def train(
                     checkpoint(stage_index, done)
                     return ckpt_path
                 t0 = time.perf_counter()
-                pick = int(torch.randint(len(pairs), (1,), generator=generator))
-                motion, u = pairs[pick]
-                terms = training_step(
-                    model, frames.sequence(motion), frames.heights(motion), u, stage, generator
-                )
+                steps = []
+                for _ in range(stage.batch):
+                    motion, u = pairs[int(torch.randint(len(pairs), (1,), generator=generator))]
+                    seq, scan_h = frames.sequence(motion), frames.heights(motion)
+                    steps.append(training_step(model, seq, scan_h, u, stage, generator))
+                terms = {k: sum(d[k] for d in steps) / len(steps) for k in steps[0]}
                 optimizer.zero_grad(set_to_none=True)
                 terms["total"].backward()
                 optimizer.step()

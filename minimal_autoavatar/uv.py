@@ -262,13 +262,20 @@ class UVRasterizer:
         """
         V, R = self.num_verts, self.resolution
         check_shape("feats", feats, (V, -1), f"Pass per-vertex features (..., {V}, C).")
-        # (..., N, 3, C) corner values, weighted by the barycentric coordinates.
-        vals = torch.einsum(
-            "...nkc,nk->...cn", feats[..., self.texel_verts, :], self.texel_bary.to(feats)
-        )
-        out = feats.new_zeros(*feats.shape[:-2], feats.shape[-1], R * R)
-        out[..., self.texel] = vals
-        return out.unflatten(-1, (R, R))
+        batch, C = feats.shape[:-2], feats.shape[-1]
+        # Each texel's value is the sum of its face's three corner values, weighted by the
+        # barycentric coordinates: one weighted embedding bag per texel over the (V, B * C)
+        # table of all batch elements (several times faster than gathering (N, 3, C) corners).
+        table = feats.movedim(-2, 0).reshape(V, -1)
+        vals = F.embedding_bag(
+            self.texel_verts.to(feats.device),
+            table,
+            per_sample_weights=self.texel_bary.to(feats),
+            mode="sum",
+        )  # (N, B * C)
+        out = feats.new_zeros(R * R, table.shape[1])
+        out[self.texel.to(feats.device)] = vals
+        return out.reshape(R * R, *batch, C).movedim(0, -1).unflatten(-1, (R, R)).contiguous()
 
     def resample(self, uv_map: torch.Tensor) -> torch.Tensor:
         """A UV map back to the vertices: bilinear sampling at every UV copy, copies averaged.

@@ -204,30 +204,28 @@ def test_notebook_times_runs_a_notebook_and_reads_its_cpu_time(tmp_path):
 
 def test_ablation_variants_change_one_thing_each():
     """benchmarks/ablation.py: the variants are the tutorial recipe scaled down, each changed
-    where its name says, and ``own_rollouts`` ends every recipe with OWN_ROLLOUT_STAGES (no
-    training here: the configs only)."""
+    where its name says (no training here: the configs only)."""
     ablation = _script("ablation")
     base = get_config("tutorial")
     v = ablation.variants(0.25)
     recipe = v["tutorial recipe"]
-    assert [s.iterations for s in recipe.stages] == [375, 125, 75]
+    first, own, decoder = recipe.stages
+    assert [s.iterations for s in recipe.stages] == [375, 100, 150]
     assert [dataclasses.replace(s, iterations=0) for s in recipe.stages] == [
         dataclasses.replace(s, iterations=0) for s in base.stages
     ]
     assert recipe.model == base.model
+    assert (own.rollout, own.history_noise, decoder.frozen) == (6, 0.0, ("encoder",))
+    assert v["no own-rollout stage"].stages == (first, decoder)
+    joint = v["decoder stage trains the encoder too (prior + sdf)"].stages
+    assert joint[:2] == (first, own) and joint[2].frozen == () and "prior" in joint[2].losses
     assert all(s.history_noise == 0 for s in v["no history noise"].stages)
     assert v["no history noise"].model == base.model
+    before = v["the recipe before (1-step sdf, 2-step rollouts, all noisy)"].stages
+    assert [(s.iterations, s.rollout, s.frozen) for s in before] == [
+        (375, 1, ()), (125, 1, ()), (75, 2, ()),
+    ]  # fmt: skip
+    assert all(s.history_noise == first.history_noise for s in before)
     assert not v["no prior feedback (the measured surface, as the paper)"].model.feed_back_prior
-    assert v["no rollout stages (teacher forcing only)"].stages == recipe.stages[:2]
     assert not v["no hole filling"].model.fill_holes
     assert v["IGR losses (Eq. 3) instead of heights"].stages[0].losses == ("igr",)
-    own = ablation.variants(0.25, own_rollouts=True)
-    assert set(own) == set(v)
-    for name, cfg in own.items():
-        if cfg.stages[: len(recipe.stages)] == recipe.stages:  # variants that keep the recipe
-            n = len(recipe.stages)
-            tail = cfg.stages[n : n + len(ablation.OWN_ROLLOUT_STAGES)]
-            assert [(s.rollout, s.losses, s.history_noise) for s in tail] == [
-                (s.rollout, s.losses, s.history_noise) for s in ablation.OWN_ROLLOUT_STAGES
-            ], name
-    assert [s.iterations for s in own["tutorial recipe"].stages] == [375, 125, 75, 62, 75]

@@ -75,8 +75,8 @@ def side_by_side(tutorial, shipped):
 
 
 # Issue 11, still open: after one step on the interpolation set the full model's heights
-# tie Hold's against the scan (1.92 against 1.91 mm; on meshes, the README's table, it is
-# closer than Hold: 2.05 against 2.09 mm). Strict: when it passes, this mark must go.
+# tie Hold's against the scan (1.912 against 1.911 mm; on meshes, the README's table, it is
+# closer than Hold: 2.07 against 2.09 mm). Strict: when it passes, this mark must go.
 _TIES_HOLD = pytest.mark.xfail(
     strict=True, reason="issue 11: ties Hold after one step on the interpolation set"
 )
@@ -109,6 +109,28 @@ def test_full_model_beats_the_pose_only_models(side_by_side):
                 ours = side_by_side.value("Ours", split, k, metric)
                 for pose in ("Pose", "Pose+dPose"):
                     assert ours < side_by_side.value(pose, split, k, metric), (split, k, pose)
+
+
+@pytest.mark.parametrize(
+    "split",
+    [
+        "interpolation",
+        pytest.param(
+            "extrapolation",
+            marks=pytest.mark.xfail(
+                strict=True, reason="issue 11: 27 % sign flips against the true surface's 10 %"
+            ),
+        ),
+    ],
+)
+def test_full_model_rolls_out_smoothly(side_by_side, split):
+    """Over 8-step rollouts the full model's heights wobble at most 0.5 mm (notebook 05's
+    wobble, the median mean |second difference|) and their frame-to-frame change flips sign
+    about as often as the true surface's: within 15 points (issue 11)."""
+    dyn = {d["predictor"]: d for d in side_by_side.dynamics if d["split"] == split}
+    ours, truth = dyn["Ours"], dyn["true surface"]
+    assert ours["wobble_mm"] <= 0.5, ours
+    assert abs(ours["flips"] - truth["flips"]) <= 0.15, (ours, truth)
 
 
 def test_full_model_uses_its_history(tutorial, shipped):

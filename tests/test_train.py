@@ -264,3 +264,66 @@ def test_history_noise_corrupts_the_input_not_the_target(tiny, monkeypatch):
     assert torch.equal(targets[0], scan_h[u])  # the target is the scan's, untouched
     with pytest.raises(ValueError, match="history_noise"):
         dataclasses.replace(stage, history_noise=0.05)
+
+
+def _tiny_with(tmp_path, **stage_fields):
+    """The tiny config with one more stage of 2 iterations (the fields given), trained on top
+    of the finished tiny run: (state before the new stage, state after it)."""
+    cfg = TR.get_config("tiny")
+    extra = dataclasses.replace(cfg.stages[1], iterations=2, **stage_fields)
+    longer = dataclasses.replace(cfg, stages=(*cfg.stages, extra))
+    TR.train(cfg, out=tmp_path, progress=False)
+    before = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["model"]
+    TR.train(longer, out=tmp_path, progress=False)
+    return before, torch.load(tmp_path / "checkpoint.pt", weights_only=True)["model"]
+
+
+def test_a_stage_with_a_frozen_encoder_trains_the_decoder_alone(tmp_path):
+    before, after = _tiny_with(tmp_path, frozen=("encoder",))
+    moved = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
+    assert moved == {"decoder"}
+    # and the parts are trainable again in the next run of the model
+    model = AutoAvatar(TR.get_config("tiny").model, Dataset("tiny").template("B"))
+    assert all(p.requires_grad for p in model.parameters())
+    cfg = TR.get_config("tiny")
+    assert TR.TrainConfig.from_dict(
+        dataclasses.replace(cfg, stages=(dataclasses.replace(cfg.stages[0], frozen=("encoder",)),))
+        .to_dict()
+    ).stages[0].frozen == ("encoder",)  # fmt: skip
+    for bad in (("unet",), ("encoder", "decoder")):
+        with pytest.raises(ValueError, match="StageConfig.frozen"):
+            dataclasses.replace(cfg.stages[0], frozen=bad)
+
+
+def test_a_batch_stage_averages_the_losses_of_several_frames(tiny, monkeypatch, tmp_path):
+    """StageConfig(batch=3): three frames drawn and stepped per iteration, one optimiser step,
+    the logged loss their mean."""
+    calls, real = [], TR.training_step
+
+    def spy(model, seq, scan_h, u, stage, generator):
+        terms = real(model, seq, scan_h, u, stage, generator)
+        calls.append(float(terms["total"].detach()))
+        return terms
+
+    monkeypatch.setattr(TR, "training_step", spy)
+    cfg = TR.get_config("tiny")
+    one = dataclasses.replace(cfg, stages=(dataclasses.replace(cfg.stages[1], batch=3),))
+    TR.train(one, out=tmp_path, progress=False)
+    assert len(calls) == 3 * one.stages[0].iterations
+    with (tmp_path / "log.csv").open() as f:
+        logged = [float(r["total"]) for r in csv.DictReader(f)]
+    assert logged == pytest.approx([sum(calls[i : i + 3]) / 3 for i in (0, 3)], rel=1e-5)
+    with pytest.raises(ValueError, match="batch >= 1"):
+        dataclasses.replace(cfg.stages[0], batch=0)
+
+
+def test_pose_only_configs_keep_the_recipe_before_the_own_rollouts():
+    """The pose-only baselines have no state to roll out: the same data and first stage as
+    the tutorial model, then encoder and decoder trained together (no frozen part, no
+    6-step rollouts)."""
+    tut, pose, dpose = (TR.CONFIGS[n] for n in ("tutorial", "tutorial_pose", "tutorial_pose_dpose"))
+    assert pose.stages == dpose.stages and pose.stages[0] == tut.stages[0]
+    assert (pose.dataset, pose.subject) == (tut.dataset, tut.subject)
+    assert all(not s.frozen and s.rollout <= 2 for s in pose.stages)
+    assert any(s.frozen for s in tut.stages) and max(s.rollout for s in tut.stages) == 6
+    assert not pose.model.encoder.with_heights and tut.model.encoder.with_heights
