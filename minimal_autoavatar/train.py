@@ -252,36 +252,28 @@ def _tutorial(name: str, variant: str) -> TrainConfig:
     model = model_config(
         variant, "tutorial", predict_change=True, fill_holes=True, feed_back_prior=True
     )
-    if not model.encoder.with_heights:
-        return TrainConfig(
-            name=name,
-            dataset="tutorial",
-            subject="B",
-            model=model,
-            stages=(
-                StageConfig(1500, 3e-4, TUTORIAL_STAGE1, losses=("prior",), history_noise=noise),
-                StageConfig(500, 1e-4, TUTORIAL_STAGE1, losses=_HEIGHTS, history_noise=noise),
-                StageConfig(
-                    300, 5e-5, TUTORIAL_STAGE2, rollout=2, losses=_HEIGHTS, history_noise=noise
-                ),
-            ),
-            checkpoint_every=100,
-        )
-    return TrainConfig(
-        name=name,
-        dataset="tutorial",
-        subject="B",
-        model=model,
-        stages=(
-            # the prior heights, one step from noisy histories: the change, and a pull back
-            StageConfig(1500, 3e-4, TUTORIAL_STAGE1, losses=("prior",), history_noise=noise),
+    # the prior heights, one step from noisy histories: the change, and a pull back
+    first = StageConfig(1500, 3e-4, TUTORIAL_STAGE1, losses=("prior",), history_noise=noise)
+    if model.encoder.with_heights:
+        stages = (
+            first,
             # the prior heights on the model's own 6-step rollouts, no noise: smooth rollouts
             StageConfig(400, 1e-4, TUTORIAL_STAGE1, rollout=6, losses=("prior",)),
             # the decoder alone learns to read that prior back through the SDF
             StageConfig(600, 1e-4, TUTORIAL_STAGE1, losses=("sdf",), frozen=("encoder",)),
-        ),
+        )
+    else:
+        stages = (
+            first,
+            StageConfig(500, 1e-4, TUTORIAL_STAGE1, losses=_HEIGHTS, history_noise=noise),
+            StageConfig(
+                300, 5e-5, TUTORIAL_STAGE2, rollout=2, losses=_HEIGHTS, history_noise=noise
+            ),
+        )
+    return TrainConfig(
+        name=name, dataset="tutorial", subject="B", model=model, stages=stages,
         checkpoint_every=100,
-    )
+    )  # fmt: skip
 
 
 CONFIGS: dict[str, TrainConfig] = {
