@@ -25,7 +25,8 @@ the neighbour set changes. A second one, optional (``template_prior``, used by t
 training config): the network predicts the residual from the posed template's own signed
 distance, or from the template displaced by per-vertex prior heights (``prior_heights``:
 the last observed heights plus a predicted change, `model.ModelConfig.predict_change`), so
-that a few hundred CPU iterations suffice.
+that a few hundred CPU iterations suffice; that prior averages the tangent planes of the
+``prior_k`` nearest of *all* template vertices, so it follows the displaced template closely.
 
 From the authors' code (not in the paper): d and c pass a small positional encoding; the
 MLP is 82 -> 128 -> 128 (64 feature channels + 2 x 9 encoded scalars) with Softplus(beta
@@ -54,6 +55,7 @@ __all__ = [
     "weighted_pooling",
     "neighbour_fade",
     "template_plane_distance",
+    "template_prior",
     "DecoderConfig",
     "DECODER_SIZES",
     "DecoderDetails",
@@ -325,6 +327,37 @@ def template_plane_distance(
     return (w * plane).sum(-1)
 
 
+def template_prior(
+    queries: torch.Tensor,
+    verts: torch.Tensor,
+    normals: torch.Tensor,
+    k: int,
+    heights: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The decoder's template prior: `template_plane_distance` over the k nearest of the
+    given vertices (every one a candidate), faded out before the (k+1)-th.
+
+    queries: (..., N, 3) metres. verts, normals: (..., V, 3) the posed template and its unit
+    normals. k: 1 <= k <= V. heights: optional (..., V) metres, each vertex's plane moved out
+    by its height (the prior heights). Returns (..., N) metres, negative inside: about the
+    signed distance to the template displaced by ``heights``.
+    """
+    V = verts.shape[-2]
+    if not 1 <= k <= V:
+        raise ValueError(
+            f"prior_k must be in [1, V] = [1, {V}] (the template's vertices), got {k}: use "
+            "a smaller DecoderConfig.prior_k."
+        )
+    extra = k < V
+    _, idx = knn(queries, verts, k + 1 if extra else k)
+    d, c = neighbour_features(queries, verts, normals, idx)
+    fade = neighbour_fade(d[..., :k], d[..., k]) if extra else torch.ones_like(d)
+    h = None
+    if heights is not None:
+        h = _gather_vertices(heights[..., None], idx[..., :k])[..., 0]  # (..., N, k)
+    return template_plane_distance(d[..., :k], c[..., :k], fade, heights=h)
+
+
 # ------------------------------------------------------------------------- the decoder
 
 
@@ -342,11 +375,15 @@ class DecoderConfig:
     weight_norm: reparametrise every linear layer as g v / ||v|| (IGR's network).
     fade: fade each neighbour's pooling weight out before it leaves the k nearest
         (`neighbour_fade`), so that f(q) is continuous; False is the paper's pooling.
-    template_prior: add `template_plane_distance`, about the signed distance to the posed
-        template, to the head's output, so the network learns only the residual (personal
-        shape and dynamics) and starts from the body instead of f = 0. Not in the paper; the
-        ``tutorial`` training config (`train.CONFIGS`) uses it because it trains for
-        hundreds of iterations, not 90 000.
+    template_prior: add `template_prior` (`template_plane_distance` over the nearest
+        vertices), about the signed distance to the posed template, to the head's output, so
+        the network learns only the residual (personal shape and dynamics) and starts from
+        the body instead of f = 0. Not in the paper; the ``tutorial`` training config
+        (`train.CONFIGS`) uses it because it trains for hundreds of iterations, not 90 000.
+    prior_k: the neighbours whose tangent planes the template prior averages, searched among
+        *all* template vertices (not the k-NN subsample of the network's neighbours): the
+        prior is then close to the displaced template itself, not a copy smoothed over the
+        subsample's spacing (`benchmarks/template_prior.py`).
     """
 
     feature_channels: int = 64
@@ -357,9 +394,10 @@ class DecoderConfig:
     weight_norm: bool = True
     fade: bool = True
     template_prior: bool = False
+    prior_k: int = 6
 
     def __post_init__(self):
-        for name in ("feature_channels", "k", "hidden"):
+        for name in ("feature_channels", "k", "hidden", "prior_k"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DecoderConfig.{name} must be >= 1, got {getattr(self, name)}.")
         if self.pos_freqs < 0:
@@ -486,12 +524,11 @@ class SDFDecoder(nn.Module):
         # N_k(q): the k nearest among the subsample, mapped back to template vertex indices;
         # with fade, one more, whose distance sets where the others fade out.
         k, cfg = self.config.k, self.config
-        extra = (cfg.fade or cfg.template_prior) and k < knn_idx.shape[0]
+        extra = cfg.fade and k < knn_idx.shape[0]
         _, sub = knn(queries, verts[..., knn_idx, :], k + 1 if extra else k)
         d, c = neighbour_features(queries, verts, normals, knn_idx[sub])
         idx = knn_idx[sub[..., :k]]  # (..., N, k)
-        fade = neighbour_fade(d[..., :k], d[..., k]) if extra else torch.ones_like(d)
-        w_fade = fade if cfg.fade and extra else None
+        w_fade = neighbour_fade(d[..., :k], d[..., k]) if extra else None
         d, c = d[..., :k], c[..., :k]
         z = _gather_vertices(Z, idx)  # (..., N, k, C)
         batch = torch.broadcast_shapes(z.shape[:-1], d.shape)
@@ -503,10 +540,7 @@ class SDFDecoder(nn.Module):
         w = _pooling_weights(logits, w_fade)  # (..., N, k): the weighted pooling of Sec. 3.3
         sdf = self.head(_pool(e, w))[..., 0]  # (..., N)
         if cfg.template_prior:
-            h = None
-            if prior_heights is not None:
-                h = _gather_vertices(prior_heights[..., None], idx)[..., 0]  # (..., N, k)
-            sdf = sdf + template_plane_distance(d, c, fade, heights=h)
+            sdf = sdf + template_prior(queries, verts, normals, cfg.prior_k, prior_heights)
         return DecoderDetails(sdf, idx, w, d, c)
 
     def forward(

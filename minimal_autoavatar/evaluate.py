@@ -21,12 +21,12 @@ Per step k the metrics are
   heights of the fitted template on the *true* surface: an error no real dataset can give;
 * ``heights_mm``: mean |h - h_scan| on the same vertices where the scan's heights were found.
 
-and per rollout, over its first 8 steps (`dynamics_stats`): ``corr``, on the soft regions,
-the correlation of the frame-to-frame changes of the predicted heights with those of the
-true soft-tissue offsets; ``wobble_mm``, the median over the body's vertices of the mean
-|second difference| of the heights; ``flips``, the fraction of consecutive changes that flip
-sign (median over the vertices). The same three for the true surface's heights are the
-reference.
+and per rollout, over its first 8 steps (`dynamics_stats`, on the vertices whose heights are
+found in all 8 frames): ``corr``, on the soft regions, the correlation of the frame-to-frame
+changes of the predicted heights with those of the true soft-tissue offsets; ``wobble_mm``,
+the median over the body's vertices of the mean |second difference| of the heights;
+``flips``, the fraction of consecutive changes that flip sign (median over the vertices).
+The same three for the true surface's heights are the reference.
 
 Command line: ``python -m minimal_autoavatar evaluate`` (the shipped models; ``--out`` for
 the Markdown and CSV tables; fast mode: fewer rollouts, coarser meshes).
@@ -168,8 +168,14 @@ def dynamics_stats(
     frame-to-frame changes of h with those of the offsets (pooling the n - 1 changes of all
     soft vertices; NaN when h does not change); on the body, the median over the vertices of
     the mean |second difference| (mm, notebook 05's wobble) and the median fraction of
-    consecutive changes that flip sign.
+    consecutive changes that flip sign. A vertex whose height is missing (h_min: no crossing,
+    `encoding.missing_heights`) in any of the n frames is left out of all three: a jump to
+    h_min is not a motion of the surface (NaN where no vertex is left).
     """
+    found = ~missing_heights(h).any(0)
+    soft, body = soft & found, body & found
+    if not body.any():
+        return {"corr": math.nan, "wobble_mm": math.nan, "flips": math.nan}
     dh, ds = (h[1:] - h[:-1])[:, soft], (offsets[1:] - offsets[:-1])[:, soft]
     a, b = dh.flatten().double(), ds.flatten().double()
     a, b = a - a.mean(), b - b.mean()

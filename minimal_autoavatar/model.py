@@ -34,11 +34,12 @@ Three departures from the paper, switched on in the ``tutorial`` training config
   neighbours (`encoding.fill_missing_heights`) before the encoder sees them.
 * ``feed_back_prior``: the heights fed back to the next step are the prior heights H_t + dH
   (`AutoAvatar.next_heights`), not the observer search on the predicted SDF (the third arrow
-  above, which still measures the predicted surface). The decoder's prior is a smoothed
-  copy of the displaced template (`decoder.template_plane_distance` averages neighbouring
-  planes), so a surface read back and fed back loses detail at every step and the loss
-  compounds; the prior heights are what `train.prior_heights_loss` trains, one step at a
-  time, so the history keeps what the training saw. Measured on the shipped model in
+  above, which still measures the predicted surface). The decoder is trained only along
+  the observer rays and its prior averages neighbouring tangent planes
+  (`decoder.template_plane_distance`), so a surface read back and fed back can lose a little
+  detail at every step and the loss compounds; the prior heights are what
+  `train.prior_heights_loss` trains, one step at a time, so the history keeps what the
+  training saw. Measured on the shipped model in
   notebook 05 and `benchmarks/ablation.py`.
 """
 

@@ -9,6 +9,7 @@ import dataclasses
 import importlib.util
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import nbformat
 import numpy as np
@@ -16,6 +17,7 @@ import pytest
 import torch
 import trimesh
 
+from minimal_autoavatar.model import model_config
 from minimal_autoavatar.train import get_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -229,3 +231,21 @@ def test_ablation_variants_change_one_thing_each():
     assert not v["no prior feedback (the measured surface, as the paper)"].model.feed_back_prior
     assert not v["no hole filling"].model.fill_holes
     assert v["IGR losses (Eq. 3) instead of heights"].stages[0].losses == ("igr",)
+
+
+def test_template_prior_benchmark_measures_every_mesh(tiny_model, tiny_dataset):
+    """benchmarks/template_prior.py on the tiny model: one row per mesh it names, every
+    distance finite and at least the noise floor's, and a model without prior heights is
+    refused."""
+    script = _script("template_prior")
+    result = script.prior_distances(
+        tiny_model, tiny_dataset, "B", ks=(2, 4), resolution=32, max_starts=1
+    )
+    assert list(result) == ["extrapolation"]  # the tiny dataset has no interpolation start
+    rows = result["extrapolation"]
+    assert len(rows) == 6 and "prior alone, 4 of all vertices" in rows
+    floor = rows.pop("noise floor (true surface)")
+    assert all(np.isfinite(v) and v >= floor > 0 for v in rows.values()), rows
+    without = SimpleNamespace(config=model_config("Ours", "tutorial"))  # the paper's: no prior
+    with pytest.raises(ValueError, match="no prior heights"):
+        script.prior_distances(without, tiny_dataset, "B", resolution=32)

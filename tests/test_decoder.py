@@ -347,3 +347,46 @@ def test_template_prior_starts_from_the_posed_template():
     want = (w * c[0] * d[0]).sum() / w.sum()
     got = template_plane_distance(d, c, torch.tensor([[1.0, 1.0]]).double())
     torch.testing.assert_close(got, want[None])
+
+
+def test_template_prior_follows_a_sphere_between_the_subsample():
+    """On a sphere (radius 15 cm, vertices about 7.5 mm apart) displaced by 1 cm, the prior
+    alone (a zero head) is the exact signed distance to within 0.3 mm at random points of the
+    displaced surface; it averages the planes of the prior_k nearest of *all* vertices, so a
+    coarse k-NN subsample for the network does not change it, and more neighbours bias it
+    inwards (their tangent planes tilt away on a curved surface)."""
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(4, radius=0.15)
+    verts = torch.tensor(sphere.vertices)
+    normals = verts / verts.norm(dim=-1, keepdim=True)
+    g = torch.Generator().manual_seed(3)
+    dirs = torch.randn(500, 3, generator=g, dtype=torch.float64)
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+    Z = torch.zeros(len(verts), SMALL.feature_channels, dtype=torch.float64)
+    errors = {}
+    for prior_k in (6, 20):
+        dec = SDFDecoder(dataclasses.replace(SMALL, template_prior=True, prior_k=prior_k)).double()
+        for h in (0.0, 0.01):
+            heights = torch.full((len(verts),), h, dtype=torch.float64)
+            for delta in (-0.004, 0.0, 0.004):  # inside, on and outside the displaced sphere
+                f = dec(
+                    dirs * (0.15 + h + delta), Z, verts, normals, torch.arange(len(verts)), heights
+                )
+                coarse = dec(
+                    dirs * (0.15 + h + delta),
+                    Z,
+                    verts,
+                    normals,
+                    torch.arange(0, len(verts), 7),
+                    heights,
+                )
+                torch.testing.assert_close(coarse, f)
+                errors[prior_k, h, delta] = float((f.detach() - delta).abs().max())
+    assert max(e for (k, _, _), e in errors.items() if k == 6) < 3e-4, errors
+    assert all(errors[20, h, d] > errors[6, h, d] for (_, h, d) in errors), errors
+    with pytest.raises(ValueError, match="prior_k"):
+        DecoderConfig(prior_k=0)
+    dec = SDFDecoder(dataclasses.replace(SMALL, template_prior=True, prior_k=len(verts) + 1))
+    with pytest.raises(ValueError, match="prior_k"):
+        dec(dirs.float(), Z.float(), verts.float(), normals.float(), torch.arange(len(verts)))

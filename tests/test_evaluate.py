@@ -20,6 +20,7 @@ from minimal_autoavatar.evaluate import (
 )
 from minimal_autoavatar.metrics import scan_to_mesh_distance
 from minimal_autoavatar.model import FROZEN_PARTS
+from minimal_autoavatar.observer import H_MIN
 from minimal_autoavatar.targets import scan_heights
 
 
@@ -46,6 +47,17 @@ def test_dynamics_stats_on_known_signals():
     zigzag = 0.001 * (-1.0) ** t.expand(9, 4)  # up one frame, down the next
     z = dynamics_stats(zigzag, offsets, soft, soft)
     assert z["flips"] == 1.0 and z["wobble_mm"] == pytest.approx(4.0)
+    # A height missing in one frame (h_min: no crossing) is no motion: that vertex is left out.
+    for h in (offsets, ramp, zigzag):
+        holed = torch.cat((h, 0.002 * t), dim=1)  # a fifth vertex, found in every frame ...
+        holed[4, 4] = H_MIN  # ... but one: without the rule, it jumps by centimetres
+        five = torch.ones(5, dtype=torch.bool)
+        want = dynamics_stats(h, offsets, soft, soft)
+        got = dynamics_stats(holed, torch.cat((offsets, offsets[:, :1]), 1), five, five)
+        for key in ("corr", "wobble_mm", "flips"):
+            assert got[key] == pytest.approx(want[key]), (key, got, want)
+    gone = torch.full((9, 4), H_MIN)
+    assert all(math.isnan(v) for v in dynamics_stats(gone, offsets, soft, soft).values())
 
 
 def test_reference_predictors(tiny):

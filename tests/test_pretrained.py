@@ -74,25 +74,8 @@ def side_by_side(tutorial, shipped):
                     resolution=None)  # fmt: skip
 
 
-# Issue 11, still open: after one step on the interpolation set the full model's heights
-# tie Hold's against the scan (1.912 against 1.911 mm; on meshes, the README's table, it is
-# closer than Hold: 2.07 against 2.09 mm). Strict: when it passes, this mark must go.
-_TIES_HOLD = pytest.mark.xfail(
-    strict=True, reason="issue 11: ties Hold after one step on the interpolation set"
-)
-
-
-@pytest.mark.parametrize(
-    ("split", "k"),
-    [
-        pytest.param("interpolation", 1, marks=_TIES_HOLD),
-        ("interpolation", 2),
-        ("interpolation", 4),
-        ("extrapolation", 1),
-        ("extrapolation", 2),
-        ("extrapolation", 4),
-    ],
-)
+@pytest.mark.parametrize("split", ["interpolation", "extrapolation"])
+@pytest.mark.parametrize("k", [1, 2, 4])
 def test_full_model_beats_hold(side_by_side, split, k):
     """After 1, 2 and 4 steps the full model's heights are closer to the scan's than Hold's
     (the README's table, from `python -m minimal_autoavatar evaluate`, is on meshes)."""
@@ -118,7 +101,7 @@ def test_full_model_beats_the_pose_only_models(side_by_side):
         pytest.param(
             "extrapolation",
             marks=pytest.mark.xfail(
-                strict=True, reason="issue 11: 27 % sign flips against the true surface's 10 %"
+                strict=True, reason="issue 11: 33 % sign flips against the true surface's 10 %"
             ),
         ),
     ],
@@ -131,6 +114,18 @@ def test_full_model_rolls_out_smoothly(side_by_side, split):
     ours, truth = dyn["Ours"], dyn["true surface"]
     assert ours["wobble_mm"] <= 0.5, ours
     assert abs(ours["flips"] - truth["flips"]) <= 0.15, (ours, truth)
+
+
+def test_full_model_is_near_the_noise_floor_after_one_step(tutorial, shipped):
+    """After one step, on meshes (marching cubes at 128^3, the evaluate command's), the full
+    model's scan-to-prediction distance is at most 1.5 times the noise floor (the same distance
+    to the true surface) on both splits, and below Hold's (issue 11)."""
+    tpl = tutorial.template("B")
+    table = evaluate([Reference("hold", tpl), shipped["tutorial"][0]], tutorial, "B", steps=(1,))
+    for split in ("interpolation", "extrapolation"):
+        ours = table.value("Ours", split, 1)
+        assert ours <= 1.5 * table.value("Ours", split, 1, "floor_mm"), (split, ours)
+        assert ours < table.value("Hold", split, 1), split
 
 
 def test_full_model_uses_its_history(tutorial, shipped):
