@@ -69,21 +69,19 @@ def prior_distances(
         for clip, a in jobs[:max_starts]:
             seq = dataset.sequence(subject, clip.motion)
             q, t = seq.fit_quats, seq.fit_trans
+            fit = dataset.fitted_body(subject, clip.motion)[0]
+            pts = scan_points_near_body(seq.scan_points[a].numpy(), fit[a])
+            v, n = pose_template(tpl, q[a], t[a])
+            sub, k_net = tpl.knn_idx, model.config.decoder.k
             with torch.no_grad():
                 pred = model.predict(
                     scan_heights(dataset, subject, clip.motion)[a - T : a],
                     q[a - T : a + 1],
                     t[a - T : a + 1],
                 )
-            hp = model.next_heights(pred).cpu()
-            fit = dataset.fitted_body(subject, clip.motion)[0]
-            pts = scan_points_near_body(seq.scan_points[a].numpy(), fit[a])
-            v, n = pose_template(tpl, q[a], t[a])
-            lo, hi = pred.bounds(0.1)
-            box = (lo.cpu().numpy(), hi.cpu().numpy())
-            sub, k_net = tpl.knn_idx, model.config.decoder.k
-
-            with torch.no_grad():
+                hp = model.next_heights(pred).cpu()
+                lo, hi = pred.bounds(0.1)
+                box = (lo.cpu().numpy(), hi.cpu().numpy())
                 meshes = {
                     "displaced template (its triangles)": ((v + hp[:, None] * n).numpy(), faces)
                 }
