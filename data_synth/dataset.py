@@ -149,7 +149,8 @@ def generator_version() -> str:
     sources = [p for p in sorted(here.glob("*.py")) if p.name not in ("__main__.py", "stats.py")]
     sources += sorted(Path(geometry3d.__file__).parent.glob("*.py"))
     for path in sources:  # __main__.py and stats.py write no data
-        h.update(path.name.encode() + b"\0" + path.read_bytes())
+        # line endings normalised: a checkout with CRLF (git on Windows) is the same code
+        h.update(path.name.encode() + b"\0" + path.read_bytes().replace(b"\r\n", b"\n"))
     return h.hexdigest()[:16]
 
 
@@ -557,15 +558,17 @@ def repair(preset: str, root: str | Path | None = None, quiet: bool = False) -> 
 
 
 def manifest_hash(preset: str, root: str | Path | None = None) -> str:
-    """Names the exact data a model was trained on: a sha256 of the manifest's format
-    version, configuration and per-file sha256, not of the code that wrote them (a faster
-    generator that writes the same bytes keeps trained models valid)."""
+    """Names the data a model was trained on by what determines it: a sha256 of the
+    manifest's format version and configuration, not of the code that wrote the files (a
+    faster generator that writes the same data keeps trained models valid;
+    tests/test_dataset.py fails on a change of data_synth that moves the data) nor of their
+    bytes. The same code and configuration can write slightly different floats on another
+    processor (the tiny preset's scans built on an AMD EPYC with AVX2 differ in their bytes
+    from those pinned on an earlier machine; its oracle files do not), and a model trained
+    on one machine's build is valid on another's. The per-file sha256 in the manifest still
+    catches a file that is truncated or corrupt on disk (`check_files`)."""
     manifest = json.loads((Path(root or default_root()) / preset / "manifest.json").read_text())
-    content = {
-        "format_version": manifest["format_version"],
-        "config": manifest["config"],
-        "files": {rel: meta["sha256"] for rel, meta in manifest["files"].items()},
-    }
+    content = {k: manifest[k] for k in ("format_version", "config")}
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 
 

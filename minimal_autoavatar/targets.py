@@ -45,7 +45,7 @@ from data_synth.dataset import (
 )
 from minimal_autoavatar.observer import H_MAX, H_MIN, signed_heights_from_mesh
 
-__all__ = ["ScanHeights", "scan_heights", "version", "build", "folder"]
+__all__ = ["ScanHeights", "scan_heights", "version", "data_hash", "build", "folder"]
 
 FORMAT_VERSION = 1
 
@@ -101,6 +101,17 @@ def _job(root: str, preset: str, subject: str, motion: str) -> None:
     _write(folder(dataset) / subject / f"{motion}.npy", sequence_heights(dataset, subject, motion))
 
 
+def data_hash(dataset: Dataset) -> str:
+    """The bytes the heights are computed from: a sha256 of the per-file sha256 that the
+    dataset's manifest lists. Not `Dataset.manifest_hash`, which names the data by its
+    configuration only (what a trained model records: another processor's build of the same
+    configuration differs in its last bits), so that heights are computed again whenever the
+    data is rebuilt with other bytes."""
+    manifest = json.loads((dataset.folder / "manifest.json").read_text())
+    files = {rel: f["sha256"] for rel, f in manifest["files"].items()}
+    return hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def _files(dataset: Dataset) -> list[tuple[str, str, str]]:
     c = dataset.config
     return [(s, m, f"{s}/{m}.npy") for s in c.subjects for m in c.motions]
@@ -118,7 +129,7 @@ def check(dataset: Dataset, check_hashes: bool = True) -> tuple[list[str], dict[
     problems = []
     if manifest.get("format_version") != FORMAT_VERSION:
         problems.append(f"format version {manifest.get('format_version')}")
-    if manifest.get("dataset") != dataset.manifest_hash:
+    if manifest.get("dataset") != data_hash(dataset):
         problems.append("computed on other data (the dataset was rebuilt)")
     if manifest.get("version") != version():
         problems.append("computed by another version of the observer code (stale)")
@@ -186,7 +197,7 @@ def build(
     manifest = {
         "format_version": FORMAT_VERSION,
         "preset": dataset.preset,
-        "dataset": dataset.manifest_hash,
+        "dataset": data_hash(dataset),
         "version": version(),
         "settings": _settings(),
         "files": files,

@@ -116,6 +116,32 @@ def test_full_model_rolls_out_smoothly(side_by_side, split):
     assert abs(ours["flips"] - truth["flips"]) <= 0.15, (ours, truth)
 
 
+def _correlations(side_by_side) -> dict:
+    return {(d["predictor"], d["split"]): d["corr"] for d in side_by_side.dynamics}
+
+
+def test_full_model_follows_the_soft_tissue_better_than_pose_alone(side_by_side):
+    """Over 8-step rollouts, on the soft regions, the frame-to-frame changes of the full
+    model's heights correlate with those of the true soft-tissue offsets at least 0.2 better
+    than those of either pose-only model, on both splits (README: 0.35 and 0.50 against
+    -0.03 to 0.05)."""
+    corr = _correlations(side_by_side)
+    for split in ("interpolation", "extrapolation"):
+        pose = max(corr["Pose", split], corr["Pose+dPose", split])
+        assert corr["Ours", split] > pose + 0.2, (split, corr)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 11: correlation 0.35 on the interpolation set (the true surface's 0.68)",
+)
+def test_full_model_correlates_with_the_soft_tissue(side_by_side):
+    """That correlation is at least 0.5 on both splits (issue 11)."""
+    corr = _correlations(side_by_side)
+    for split in ("interpolation", "extrapolation"):
+        assert corr["Ours", split] >= 0.5, (split, corr)
+
+
 def test_full_model_is_near_the_noise_floor_after_one_step(tutorial, shipped):
     """After one step, on meshes (marching cubes at 128^3, the evaluate command's), the full
     model's scan-to-prediction distance is at most 1.5 times the noise floor (the same distance

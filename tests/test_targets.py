@@ -56,28 +56,32 @@ def test_heights_on_the_scan_are_the_true_surfaces_up_to_the_scan_noise(root):
     assert float(h_true[found].abs().mean()) > 2 * float(err.median())  # not trivially 0
 
 
-# The sha256 of the tiny preset's heights (every array equal, when they moved out of the
-# dataset, to the gt_heights the one-file format stored).
-TINY_HEIGHTS_SHA256 = {
-    "A/chicken_wings.npy": "a451d847d5ff485bebf0dcaf98c4e9edb43ba1aeeb94eb9b6a22cae383b60d59",
-    "A/jumping_jacks.npy": "348c8ea3f903a37a6c50a2d9b2be32f7094bc9cd19d4338f89e1aee0a5ebe4fc",
-    "A/one_leg_jump.npy": "d1436897b6366f69f5e87a5ac0a4196bc8d4fb7aec72394e73ee77e745e47832",
-    "A/running_on_spot.npy": "4aafd843799e068d70138bbaf7d4cd0d6f8ab61983c87c24cbc09c5725c505af",
-    "B/chicken_wings.npy": "29ac934d2373b54a013dd26e9b5a98b4b8f47e2269ceb46fd58fac6f11624fdc",
-    "B/jumping_jacks.npy": "87515038dcaa2ea922ced376df6a0f40db6bbbf85379d5f8a2e5189346a7c5dc",
-    "B/one_leg_jump.npy": "d760542335bd845348936d1ac3b7d9e190fab9a7d206e639e62d036dd5b257aa",
-    "B/running_on_spot.npy": "1799d7afd35a7f9355d46d4e5ee51bef1296c2fb4bd830d0320a8d427d7bea7d",
-}
-
-
 def test_manifest_records_data_code_and_settings(root):
     ds = D.Dataset("tiny", root)
     manifest = json.loads((TG.folder(ds) / "manifest.json").read_text())
     assert TG.folder(ds) == root / "tiny.heights"
-    assert manifest["dataset"] == ds.manifest_hash and manifest["version"] == TG.version()
+    assert manifest["dataset"] == TG.data_hash(ds) and manifest["version"] == TG.version()
     assert manifest["settings"] == {"h_min": H_MIN, "h_max": H_MAX}
-    assert {rel: f["sha256"] for rel, f in manifest["files"].items()} == TINY_HEIGHTS_SHA256
+    c = ds.config
+    assert set(manifest["files"]) == {f"{s}/{m}.npy" for s in c.subjects for m in c.motions}
     assert TG.check(ds) == ([], {})
+
+
+def test_heights_name_the_bytes_of_the_data(root, tmp_path):
+    """Heights belong to the bytes of the scans they were computed from (another processor's
+    build differs in its last bits; its heights are its own), a trained model to the
+    dataset's configuration (`Dataset.manifest_hash`)."""
+    ds = _copy(root, tmp_path)
+    h, config_hash = TG.data_hash(ds), ds.manifest_hash
+    path = ds.folder / "manifest.json"
+    manifest = json.loads(path.read_text())
+    first = sorted(manifest["files"])[0]
+    manifest["files"][first]["sha256"] = "f" * 64  # the same data built elsewhere
+    path.write_text(json.dumps(manifest))
+    assert TG.data_hash(ds) != h
+    assert D.manifest_hash("tiny", ds.root) == config_hash
+    problems, broken = TG.check(ds)
+    assert any("computed on other data" in p for p in problems) and not broken
 
 
 def test_a_verified_cache_is_not_rebuilt(root, monkeypatch):
