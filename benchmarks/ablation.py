@@ -1,7 +1,9 @@
 """What each departure of the tutorial recipe buys: short trainings, one change at a time.
 
-The tutorial model (`train.CONFIGS["tutorial"]`) departs from the paper in seven ways
-(`model.ModelConfig`, `train.StageConfig`): the encoder predicts a change of the heights and
+The tutorial model (`train.CONFIGS["tutorial"]`) departs from the paper in nine ways
+(`encoding.EncoderConfig`, `model.ModelConfig`, `train.StageConfig`): the encoder sees 12
+frames of heights but the poses of the last 3 only (``pose_history``) and the skin's
+acceleration along its normals (``with_skin_acceleration``); it predicts a change of the heights and
 the decoder's prior sits at the last heights plus that change (``predict_change``: a zero
 network is Hold); the history's missing heights are filled (``fill_holes``); the prior
 heights, not those measured on the predicted SDF, are fed back (``feed_back_prior``); the
@@ -57,8 +59,21 @@ def variants(scale: float) -> dict[str, object]:
     n_enc = first.iterations + own.iterations
     igr_its = max(1, n_enc // 4)  # an IGR iteration costs several heights ones
     noise = first.history_noise
+    paper_history = dataclasses.replace(
+        full.model.encoder, history=3, pose_history=None, with_skin_acceleration=False
+    )
     return {
         "tutorial recipe": full,
+        "the paper's history (3 frames of heights, no skin acceleration)": dataclasses.replace(
+            full, model=dataclasses.replace(full.model, encoder=paper_history)
+        ),
+        "no skin acceleration": dataclasses.replace(
+            full,
+            model=dataclasses.replace(
+                full.model,
+                encoder=dataclasses.replace(full.model.encoder, with_skin_acceleration=False),
+            ),
+        ),
         "no own-rollout stage": dataclasses.replace(full, stages=(first, decoder)),
         "decoder stage trains the encoder too (prior + sdf)": dataclasses.replace(
             full,

@@ -29,6 +29,15 @@ here are splatted into the UV map and fed to the UNet by another module.
 The pieces can be switched off, so that the baselines of Table 1 are configurations:
 Pose (p_{t+1} only), Pose+dPose (p_{t+1} and {dp_k}), and the full model (heights too).
 
+Two inputs that are not in the paper (`EncoderConfig`, off by default, on in the tutorial
+model): ``pose_history`` feeds the pose derivatives of the newest frames only, so that the
+heights can reach further back than the poses (on raw scans whose heights are noisier from
+frame to frame than the tissue moves, three frames cannot tell where the tissue is going;
+many frames can, while the pose channels, 99 per frame, would swamp the UV map); and
+``with_skin_acceleration`` feeds g(n_k . a_k), the acceleration of the posed template along
+its normal (`skin_acceleration_features`), the push that makes soft tissue jiggle, which the
+localized pose derivatives give only implicitly.
+
 `DynamicFeatureEncoder` puts it together: these channels are splatted into the UV map
 (`minimal_autoavatar.uv`), a UNet (`minimal_autoavatar.unet`) turns them into the feature
 map Z_uv, and Z_uv resampled at the vertices gives Z_{t+1} (M x C).
@@ -42,6 +51,7 @@ from dataclasses import dataclass, replace
 import torch
 import torch.nn as nn
 
+from data_synth.body import pose_template
 from geometry3d import (
     check_shape,
     quat_conjugate,
@@ -71,6 +81,7 @@ __all__ = [
     "pose_channels",
     "height_features",
     "height_channels",
+    "skin_acceleration_features",
     "vertex_inputs",
     "vertex_input_channels",
     "EncoderConfig",
@@ -339,17 +350,52 @@ def height_features(H: torch.Tensor, with_derivatives: bool = True) -> torch.Ten
     return torch.cat(feats, dim=-1)
 
 
+def skin_acceleration_features(verts: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """The acceleration of the posed template along its normals, g(n_k . a_k). Not in the paper.
+
+    verts, normals: (..., K, V, 3) the template posed at K >= 3 consecutive (fitted) poses,
+    metres and unit outward normals (`data_synth.body.pose_template`).
+    Returns (..., V, K - 2): for the middle frames k = 2 .. K-1, oldest first,
+    g(n_k . (x_{k+1} - 2 x_k + x_{k-1})), the second difference in metres per frame^2
+    through `g_transform` (1 mm per frame^2 is 3.6 m/s^2 at 60 fps). A dot product of two
+    vectors turned alike, and a second difference, which a constant velocity leaves at 0: the
+    same whatever rigid motion, or uniform glide, the whole sequence is given. The soft
+    tissue of the jiggling-body world obeys s'' = ... - gain (n . a) (`data_synth.softtissue`):
+    this is its drive, seen through the fit.
+    """
+    check_shape("verts", verts, (-1, -1, 3), "Pass the posed template (..., K, V, 3), metres.")
+    if normals.shape != verts.shape:
+        raise ValueError(
+            f"normals must have the shape of verts {tuple(verts.shape)}, got "
+            f"{tuple(normals.shape)}."
+        )
+    if verts.shape[-3] < 3:
+        raise ValueError(
+            f"verts must hold at least 3 frames along dim -3 for a second difference, got "
+            f"{verts.shape[-3]}."
+        )
+    acc = verts[..., 2:, :, :] - 2.0 * verts[..., 1:-1, :, :] + verts[..., :-2, :, :]
+    along = (acc * normals[..., 1:-1, :, :]).sum(-1)  # (..., K-2, V)
+    return g_transform(along).movedim(-2, -1)
+
+
 def vertex_input_channels(
     num_joints: int,
     history: int,
     with_heights: bool = True,
     with_pose_derivatives: bool = True,
     with_height_derivatives: bool = True,
+    pose_history: int | None = None,
+    with_skin_acceleration: bool = False,
 ) -> int:
-    """Number of channels returned by `vertex_inputs` with the same switches."""
-    c = pose_channels(num_joints, history, with_pose_derivatives)
+    """Number of channels returned by `vertex_inputs` with the same switches (and, with
+    ``with_skin_acceleration``, the `skin_acceleration_features` of the pose window)."""
+    P = history if pose_history is None else pose_history
+    c = pose_channels(num_joints, P, with_pose_derivatives)
     if with_heights:
         c += height_channels(history, with_height_derivatives)
+    if with_skin_acceleration:
+        c += P - 1
     return c
 
 
@@ -361,27 +407,48 @@ def vertex_inputs(
     H: torch.Tensor | None = None,
     with_pose_derivatives: bool = True,
     with_height_derivatives: bool = True,
+    pose_history: int | None = None,
+    skin_acceleration: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """All per-vertex encoder inputs of Sec. 3.2, ready to be splatted into the UV map.
 
     quats: (..., T+1, J, 4), root_trans: (..., T+1, 3), weights: (V, J), W: (J, J), as in
     `pose_features`. H: (..., T, M) heights with M = V, or None for the pose-only
-    baselines. Returns (..., V, C), C = vertex_input_channels(J, T, H is not None, ...):
-    [20 H_t, g(dH_k)...] when H is given, then the pose channels of `pose_features`.
-    Table 1 configurations: Pose = (H=None, with_pose_derivatives=False); Pose+dPose =
-    (H=None); the full model = defaults.
+    baselines. pose_history: P, the pose channels take only the newest P + 1 poses
+    p_{t-P+1} .. p_{t+1} (None: all T + 1, the paper; not in the paper). skin_acceleration:
+    optional (..., V, K) channels appended last (`skin_acceleration_features`).
+    Returns (..., V, C), C = vertex_input_channels(J, T, H is not None, ...):
+    [20 H_t, g(dH_k)...] when H is given, then the pose channels of `pose_features`, then
+    the skin acceleration. Table 1 configurations: Pose = (H=None,
+    with_pose_derivatives=False); Pose+dPose = (H=None); the full model = defaults.
     """
-    pose = pose_features(quats, root_trans, weights, W, with_pose_derivatives)
-    if H is None:
-        return pose
-    check_shape("H", H, (-1, -1), "Pass heights as (..., T, M) metres, or None.")
-    want = (*quats.shape[:-3], quats.shape[-3] - 1, weights.shape[0])
-    if tuple(H.shape) != want:
+    T = quats.shape[-3] - 1
+    if pose_history is not None and not 1 <= pose_history <= T:
         raise ValueError(
-            f"H must be (..., T, M) = {want}: the frames before the T+1 poses, one height "
-            f"per vertex; got {tuple(H.shape)}."
+            f"pose_history must lie in [1, T] = [1, {T}] (the T + 1 poses passed), got "
+            f"{pose_history}."
         )
-    return torch.cat((height_features(H, with_height_derivatives), pose), dim=-1)
+    P = T if pose_history is None else pose_history
+    pose = pose_features(
+        quats[..., T - P :, :, :], root_trans[..., T - P :, :], weights, W, with_pose_derivatives
+    )
+    feats = [pose]
+    if H is not None:
+        check_shape("H", H, (-1, -1), "Pass heights as (..., T, M) metres, or None.")
+        want = (*quats.shape[:-3], T, weights.shape[0])
+        if tuple(H.shape) != want:
+            raise ValueError(
+                f"H must be (..., T, M) = {want}: the frames before the T+1 poses, one "
+                f"height per vertex; got {tuple(H.shape)}."
+            )
+        feats.insert(0, height_features(H, with_height_derivatives))
+    if skin_acceleration is not None:
+        check_shape(
+            "skin_acceleration", skin_acceleration, (weights.shape[0], -1),
+            "Pass skin_acceleration_features(...) of the same frames, (..., V, K).",
+        )  # fmt: skip
+        feats.append(skin_acceleration.to(pose))
+    return torch.cat(feats, dim=-1)
 
 
 # ------------------------------------------------------------ the encoder of Sec. 3.2
@@ -401,6 +468,12 @@ class EncoderConfig:
     change_channel: one more output channel, after the C features: the change of the heights
         that `model.AutoAvatar` adds to the last heights (`model.ModelConfig.predict_change`;
         not in the paper).
+    pose_history: P, the pose channels take the newest P + 1 of the T + 1 poses only (None:
+        all, P = T, the paper). Lets the heights reach back further than the poses. Not in
+        the paper.
+    with_skin_acceleration: add the P - 1 channels of `skin_acceleration_features` over the
+        same P + 1 poses (the posed template's acceleration along its normals). Not in the
+        paper.
     """
 
     history: int = 3
@@ -412,6 +485,8 @@ class EncoderConfig:
     unet_width: int = 64
     feature_channels: int = 64
     change_channel: bool = False
+    pose_history: int | None = None
+    with_skin_acceleration: bool = False
 
     def __post_init__(self):
         need = 2 if self.with_heights and self.with_height_derivatives else 1
@@ -419,6 +494,16 @@ class EncoderConfig:
             raise ValueError(
                 f"EncoderConfig.history must be >= {need} for these inputs (a derivative "
                 f"needs two frames), got {self.history}."
+            )
+        if self.pose_history is not None and not 1 <= self.pose_history <= self.history:
+            raise ValueError(
+                f"EncoderConfig.pose_history must be None or in [1, history = "
+                f"{self.history}], got {self.pose_history}."
+            )
+        if self.with_skin_acceleration and self.poses_used < 3:
+            raise ValueError(
+                "EncoderConfig.with_skin_acceleration needs at least 3 poses for a second "
+                f"difference: pose_history (or history) >= 2, got {self.poses_used - 1}."
             )
         if self.uv_resolution % 2**self.unet_depth:
             raise ValueError(
@@ -432,6 +517,11 @@ class EncoderConfig:
         return self.feature_channels + int(self.change_channel)
 
     @property
+    def poses_used(self) -> int:
+        """How many of the T + 1 poses the pose channels see: P + 1."""
+        return (self.history if self.pose_history is None else self.pose_history) + 1
+
+    @property
     def in_channels(self) -> int:
         """Channels of the splatted input map (`vertex_input_channels`, 24 joints)."""
         return vertex_input_channels(
@@ -440,6 +530,8 @@ class EncoderConfig:
             self.with_heights,
             self.with_pose_derivatives,
             self.with_height_derivatives,
+            self.pose_history,
+            self.with_skin_acceleration,
         )
 
 
@@ -477,12 +569,13 @@ class DynamicFeatureEncoder(nn.Module):
     joints' parents (`data_synth.skeleton.PARENTS`), for W of Eq. (2).
 
     Attributes: ``uv`` (the template's UVRasterizer at config.uv_resolution), ``unet``,
-    ``weights`` and ``W`` (buffers).
+    ``weights`` and ``W`` (buffers), ``template`` (posed for the skin acceleration).
     """
 
     def __init__(self, config: EncoderConfig, template, parents: Sequence[int]):
         super().__init__()
         self.config = config
+        self.template = template
         W = joint_association_matrix(parents)
         check_shape("template.weights", template.weights, (-1, W.shape[0]))
         if W.shape[0] != 24:
@@ -520,14 +613,26 @@ class DynamicFeatureEncoder(nn.Module):
             "quats", quats, (cfg.history + 1, 24, 4), "Pass the T + 1 poses p_{t-T+1..t+1}."
         )
         check_shape("root_trans", root_trans, (cfg.history + 1, 3), "Pass (..., T + 1, 3) metres.")
+        quats, root_trans = quats.float(), root_trans.float()
+        acc = None
+        if cfg.with_skin_acceleration:
+            n = cfg.poses_used
+            verts, normals = pose_template(
+                self.template,
+                quats[..., -n:, :, :].to(self.weights.device),
+                root_trans[..., -n:, :].to(self.weights.device),
+            )
+            acc = skin_acceleration_features(verts, normals)
         return vertex_inputs(
-            quats.float(),
-            root_trans.float(),
+            quats,
+            root_trans,
             self.weights,
             self.W,
             None if H is None else H.float(),
             with_pose_derivatives=cfg.with_pose_derivatives,
             with_height_derivatives=cfg.with_height_derivatives,
+            pose_history=cfg.pose_history,
+            skin_acceleration=acc,
         )
 
     def forward(

@@ -1,6 +1,7 @@
 """AutoAvatar = dynamic feature encoder + articulation-aware decoder (paper Sec. 3).
 
-One autoregressive step, with T = 3:
+One autoregressive step, with the paper's T = 3 (the tutorial model's heights reach back 12
+frames, its poses 3: `encoding.EncoderConfig.pose_history`):
 
     H_{t-2..t} (T heights), p_{t-2..t+1} (T + 1 poses)
         --DynamicFeatureEncoder-->  Z_{t+1}  (one feature per template vertex)

@@ -19,7 +19,10 @@ learning rates of the paper for the ``paper`` config. Configurations (`CONFIGS`)
   (``minimal_autoavatar/models/tutorial.pt``). Trained with the paper's two stages and
   objective at this budget, the model lost to Hold (the last heights, reposed) and ignored
   its history, so it departs from the paper (each departure is measured by
-  ``benchmarks/ablation.py``): the model predicts the change of the heights,
+  ``benchmarks/ablation.py``): the encoder sees HEIGHTS_HISTORY = 12 frames of heights,
+  the poses of the last 3 and the skin's acceleration along its normals
+  (`encoding.EncoderConfig`: on raw scans three frames of heights cannot tell where the
+  tissue is going, ``benchmarks/history_length.py``); the model predicts the change of the heights,
   fills the history's holes and feeds back its prior heights (`model.ModelConfig`), and it
   is trained on the heights that the autoregression feeds back (`prior_heights_loss`,
   `heights_loss`) instead of Eq. (3), in three stages: the prior heights one step ahead of
@@ -238,6 +241,11 @@ _HEIGHTS = ("prior", "sdf")
 # metres: the std of the noise on the history of the tutorial recipe's training steps
 # (`history_noise`), about the error the rollout adds to its history per step
 HISTORY_NOISE = 0.0015
+# frames of heights the tutorial model sees (the paper: T = 3). From frame to frame the heights
+# of a raw scan move about 3 mm (noise), the soft tissue 0.7 mm (measured on the tutorial data by
+# benchmarks/history_length.py): a linear predictor needs about 8 frames to tell where the
+# tissue is going, and more than 12 hardly help
+HEIGHTS_HISTORY = 12
 
 
 def _tutorial(name: str, variant: str) -> TrainConfig:
@@ -249,9 +257,13 @@ def _tutorial(name: str, variant: str) -> TrainConfig:
     variants keep the recipe shipped before, whose later stages train encoder and decoder
     together."""
     noise = HISTORY_NOISE
+    # the full model: heights from HEIGHTS_HISTORY frames back, poses from the last 3 as in
+    # the paper, and the template's acceleration along its normals (`encoding.EncoderConfig`)
+    longer = dict(history=HEIGHTS_HISTORY, pose_history=3, with_skin_acceleration=True)
     model = model_config(
-        variant, "tutorial", predict_change=True, fill_holes=True, feed_back_prior=True
-    )
+        variant, "tutorial", predict_change=True, fill_holes=True, feed_back_prior=True,
+        **(longer if variant == "Ours" else {}),
+    )  # fmt: skip
     # the prior heights, one step from noisy histories: the change, and a pull back
     first = StageConfig(1500, 3e-4, TUTORIAL_STAGE1, losses=("prior",), history_noise=noise)
     if model.encoder.with_heights:

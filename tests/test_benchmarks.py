@@ -231,6 +231,37 @@ def test_ablation_variants_change_one_thing_each():
     assert not v["no prior feedback (the measured surface, as the paper)"].model.feed_back_prior
     assert not v["no hole filling"].model.fill_holes
     assert v["IGR losses (Eq. 3) instead of heights"].stages[0].losses == ("igr",)
+    paper = v["the paper's history (3 frames of heights, no skin acceleration)"].model.encoder
+    assert (paper.history, paper.pose_history, paper.with_skin_acceleration) == (3, None, False)
+    assert base.model.encoder.in_channels - paper.in_channels == (12 - 3) + 2
+    no_acc = v["no skin acceleration"].model
+    assert no_acc.encoder == dataclasses.replace(base.model.encoder, with_skin_acceleration=False)
+    assert dataclasses.replace(no_acc, encoder=base.model.encoder) == base.model
+
+
+def test_history_length_fit_recovers_a_linear_process():
+    """benchmarks/history_length.py: on heights that follow a known linear rule of the
+    encoder's inputs, the least-squares fit finds the rule, and its rollout reproduces them."""
+    script = _script("history_length")
+    V, N = 30, 60
+    g = torch.Generator().manual_seed(0)
+    acc = 0.1 * torch.randn(N, V, generator=g, dtype=torch.float64)
+    h = torch.zeros(N, V, dtype=torch.float64)
+    h[:3] = 0.01 * torch.randn(3, V, generator=g, dtype=torch.float64)
+    # H_{t+1} - H_t = 0.6 dH_t - 0.2 dH_{t-1} - 0.03 H_t + 0.004 a_t - 0.002 a_{t-1} + 1e-4
+    rule = torch.tensor([-0.03, 0.6, -0.2, 0.004, -0.002, 1e-4], dtype=torch.float64)
+    m = script.Motion.__new__(script.Motion)
+    m.acc, m.missing = acc, torch.zeros(N, V, dtype=torch.bool)
+    m.offsets = torch.zeros(N, V, dtype=torch.float64)
+    for t in range(2, N - 1):
+        m.heights = h
+        h[t + 1] = h[t] + m.features(h[t - 2 : t + 1], t, True) @ rule
+    clip = SimpleNamespace(motion="m", start=0, stop=N)
+    soft = torch.ones(V, dtype=torch.bool)
+    coef = script.fit({"m": m}, [clip], soft, 3, with_acc=True)
+    torch.testing.assert_close(coef, rule, atol=1e-8, rtol=1e-6)
+    without = script.fit({"m": m}, [clip], soft, 3, with_acc=False)
+    assert without.shape == (4,)  # H_t, two differences, the constant
 
 
 def test_template_prior_benchmark_measures_every_mesh(tiny_model, tiny_dataset):

@@ -29,6 +29,7 @@ from minimal_autoavatar.encoding import (
     pose_derivatives,
     pose_features,
     root_velocity,
+    skin_acceleration_features,
     vertex_input_channels,
     vertex_inputs,
 )
@@ -187,6 +188,67 @@ def test_vertex_inputs_configurations():
     assert dpose.shape == (V, vertex_input_channels(J, T, with_heights=False))
 
 
+def test_pose_history_keeps_the_newest_poses_only():
+    T, P, V = 6, 3, 7
+    quats, trans = random_quats(T + 1, J, seed=6).float(), 0.01 * torch.randn(T + 1, 3)
+    weights, W = random_weights(V).float(), joint_association_matrix(PARENTS)
+    H = 0.01 * torch.randn(T, V, generator=torch.Generator().manual_seed(2))
+    x = vertex_inputs(quats, trans, weights, W, H, pose_history=P)
+    assert x.shape == (V, vertex_input_channels(J, T, pose_history=P))
+    assert x.shape[-1] == height_channels(T) + pose_channels(J, P)
+    torch.testing.assert_close(x[:, : height_channels(T)], height_features(H))
+    newest = pose_features(quats[T - P :], trans[T - P :], weights, W)
+    torch.testing.assert_close(x[:, height_channels(T) :], newest)
+    # the older poses do not matter; the newest do
+    older = quats.clone()
+    older[0] = random_quats(J, seed=9).float()
+    torch.testing.assert_close(vertex_inputs(older, trans, weights, W, H, pose_history=P), x)
+    newer = quats.clone()
+    newer[-1] = random_quats(J, seed=9).float()
+    assert (vertex_inputs(newer, trans, weights, W, H, pose_history=P) - x).abs().max() > 0.1
+    assert torch.equal(vertex_inputs(quats, trans, weights, W, H, pose_history=T),
+                       vertex_inputs(quats, trans, weights, W, H))  # fmt: skip
+
+
+def _circle(K: int, radius: float, step: float, dtype=torch.float64):
+    """K frames of V points on a circle about z, turning by ``step`` radians per frame, and
+    their outward normals."""
+    phase = torch.linspace(0, 2 * math.pi, 9, dtype=dtype)[:-1]
+    angle = phase[None, :] + step * torch.arange(K, dtype=dtype)[:, None]  # (K, V)
+    n = torch.stack((angle.cos(), angle.sin(), torch.zeros_like(angle)), -1)
+    return radius * n + torch.tensor([0.0, 0.0, 1.0], dtype=dtype), n
+
+
+def test_skin_acceleration_of_analytic_motions():
+    g = torch.Generator().manual_seed(3)
+    verts = torch.randn(1, 50, 3, generator=g, dtype=torch.float64)
+    normals = torch.nn.functional.normalize(
+        torch.randn(1, 50, 3, generator=g, dtype=torch.float64), dim=-1
+    )
+    k = torch.arange(5, dtype=torch.float64)[:, None, None]
+    # standing still and gliding at constant velocity: no push
+    glide = verts + k * torch.tensor([0.01, -0.02, 0.005], dtype=torch.float64)
+    assert skin_acceleration_features(glide, normals.expand_as(glide)).abs().max() < 1e-12
+    # a uniform acceleration a d (metres per frame^2): the second difference is a d at every k
+    a, d = 0.002, torch.tensor([0.0, 0.6, 0.8], dtype=torch.float64)
+    falling = verts + 0.5 * a * k**2 * d
+    got = skin_acceleration_features(falling, normals.expand_as(falling))
+    assert got.shape == (50, 3)
+    want = g_transform(a * (normals[0] @ d))[:, None].expand(50, 3)
+    torch.testing.assert_close(got, want)
+    # a point turning on a circle of radius r by theta per frame: the second difference
+    # points inwards, -4 r sin^2(theta / 2) along the outward normal (the centripetal push)
+    r, theta = 0.15, 0.05
+    v, n = _circle(4, r, theta)
+    want = g_transform(torch.tensor(-4 * r * math.sin(theta / 2) ** 2, dtype=torch.float64))
+    torch.testing.assert_close(skin_acceleration_features(v, n), want.expand(8, 2))
+    # turning and shifting the whole sequence changes nothing
+    R = torch.from_numpy(Rotation.from_rotvec([0.4, -1.2, 2.0]).as_matrix())
+    torch.testing.assert_close(
+        skin_acceleration_features(falling @ R.T + 3.0, normals.expand_as(falling) @ R.T), got
+    )
+
+
 def test_bad_inputs_give_clear_errors():
     W = joint_association_matrix(PARENTS)
     with pytest.raises(ValueError, match="at least 2 frames"):
@@ -210,3 +272,13 @@ def test_bad_inputs_give_clear_errors():
     with pytest.raises(ValueError, match=r"H must be \(\.\.\., T, M\) = \(3, 5\)"):
         vertex_inputs(quat_identity(4, J), torch.zeros(4, 3), torch.ones(5, J) / J, W,
                       torch.zeros(4, 5))  # fmt: skip
+    with pytest.raises(ValueError, match=r"pose_history must lie in \[1, T\] = \[1, 3\]"):
+        vertex_inputs(quat_identity(4, J), torch.zeros(4, 3), torch.ones(5, J) / J, W,
+                      pose_history=4)  # fmt: skip
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        skin_acceleration_features(torch.zeros(2, 5, 3), torch.zeros(2, 5, 3))
+    with pytest.raises(ValueError, match="normals must have the shape of verts"):
+        skin_acceleration_features(torch.zeros(3, 5, 3), torch.zeros(3, 4, 3))
+    with pytest.raises(ValueError, match="skin_acceleration must have shape"):
+        vertex_inputs(quat_identity(4, J), torch.zeros(4, 3), torch.ones(5, J) / J, W,
+                      skin_acceleration=torch.zeros(4, 2))  # fmt: skip

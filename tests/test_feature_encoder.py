@@ -62,6 +62,9 @@ def test_table1_channel_counts():
     assert encoder_config("Pose+dPose").in_channels == 96 + 3 * (23 * 4 + 7)
     assert encoder_config("Ours").in_channels == 96 + 3 * (23 * 4 + 7) + 3
     assert encoder_config("Ours", with_height_derivatives=False).in_channels == 96 + 297 + 1
+    # the tutorial model: 12 frames of heights, the poses of the last 3 and 2 accelerations
+    longer = encoder_config("Ours", history=12, pose_history=3, with_skin_acceleration=True)
+    assert longer.in_channels == 96 + 297 + 12 + 2
     paper = encoder_config("Ours", "paper")
     assert (paper.uv_resolution, paper.unet_depth, paper.feature_channels) == (256, 4, 64)
 
@@ -82,6 +85,28 @@ def test_heights_are_wired_through(template):
         assert float((enc(H2, quats, root) - Z).abs().max()) > 1e-4
         Zp = make(template, "Pose+dPose")(None, quats, root)
         assert Zp.shape == Z.shape
+
+
+def test_skin_acceleration_is_the_posed_templates(template):
+    """The encoder's last channels are the acceleration of its own template, posed at the
+    newest P + 1 poses, along the normals (`skin_acceleration_features`)."""
+    from data_synth.body import pose_template
+    from minimal_autoavatar.encoding import skin_acceleration_features
+
+    enc = make(template, "Ours", history=5, pose_history=3, with_skin_acceleration=True)
+    g = torch.Generator().manual_seed(4)
+    H = 0.01 * torch.randn(5, template.num_verts, generator=g)
+    quats = quat_from_axis_angle(0.3 * torch.randn(6, 24, 3, generator=g))
+    root = 0.02 * torch.randn(6, 3, generator=g)
+    x = enc.vertex_inputs(H, quats, root)
+    assert x.shape == (template.num_verts, enc.config.in_channels)
+    verts, normals = pose_template(template, quats[-4:], root[-4:])
+    torch.testing.assert_close(x[:, -2:], skin_acceleration_features(verts, normals))
+    assert x[:, -2:].abs().max() > 0.05  # the random poses do push the skin
+    with pytest.raises(ValueError, match="needs at least 3 poses"):
+        encoder_config("Ours", history=3, pose_history=1, with_skin_acceleration=True)
+    with pytest.raises(ValueError, match=r"pose_history must be None or in \[1, history = 3\]"):
+        encoder_config("Ours", pose_history=4)
 
 
 def test_bad_inputs_are_explained(template):

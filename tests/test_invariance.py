@@ -43,12 +43,12 @@ def moved(template, quats, trans, axis_angle, shift):
     return q, t
 
 
-def random_model(template, variant: str) -> AutoAvatar:
+def random_model(template, variant: str, **encoder) -> AutoAvatar:
     """A model whose features are not all zero: an untrained UNet's head is zero, and a zero
     network would be invariant trivially."""
     cfg = model_config(
         variant, "tutorial", predict_change=True, fill_holes=True, uv_resolution=32,
-        unet_depth=2, unet_width=8,
+        unet_depth=2, unet_width=8, **encoder,
     )  # fmt: skip
     torch.manual_seed(0)
     model = AutoAvatar(cfg, template)
@@ -98,9 +98,17 @@ def test_without_the_root_frame_the_inputs_would_change(template, frames):
     torch.testing.assert_close(r, r2, atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize("variant", ["Ours", "Pose+dPose", "Pose"])
-def test_predicted_heights_do_not_depend_on_heading_or_position(template, frames, variant):
-    model = random_model(template, variant)
+# the tutorial model's inputs: the poses of the newest 2 of T = 3 derivatives, and the skin's
+# acceleration (`encoding.EncoderConfig`)
+ACCELERATION = dict(pose_history=2, with_skin_acceleration=True)
+
+
+@pytest.mark.parametrize(
+    "variant, encoder",
+    [("Ours", {}), ("Ours", ACCELERATION), ("Pose+dPose", {}), ("Pose", {})],
+)
+def test_predicted_heights_do_not_depend_on_heading_or_position(template, frames, variant, encoder):
+    model = random_model(template, variant, **encoder)
     q, t = frames
     g = torch.Generator().manual_seed(2)
     H = (

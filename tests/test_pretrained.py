@@ -94,18 +94,7 @@ def test_full_model_beats_the_pose_only_models(side_by_side):
                     assert ours < side_by_side.value(pose, split, k, metric), (split, k, pose)
 
 
-@pytest.mark.parametrize(
-    "split",
-    [
-        "interpolation",
-        pytest.param(
-            "extrapolation",
-            marks=pytest.mark.xfail(
-                strict=True, reason="issue 11: 33 % sign flips against the true surface's 10 %"
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("split", ["interpolation", "extrapolation"])
 def test_full_model_rolls_out_smoothly(side_by_side, split):
     """Over 8-step rollouts the full model's heights wobble at most 0.5 mm (notebook 05's
     wobble, the median mean |second difference|) and their frame-to-frame change flips sign
@@ -123,7 +112,7 @@ def _correlations(side_by_side) -> dict:
 def test_full_model_follows_the_soft_tissue_better_than_pose_alone(side_by_side):
     """Over 8-step rollouts, on the soft regions, the frame-to-frame changes of the full
     model's heights correlate with those of the true soft-tissue offsets at least 0.2 better
-    than those of either pose-only model, on both splits (README: 0.35 and 0.50 against
+    than those of either pose-only model, on both splits (README: 0.61 and 0.89 against
     -0.03 to 0.05)."""
     corr = _correlations(side_by_side)
     for split in ("interpolation", "extrapolation"):
@@ -131,12 +120,9 @@ def test_full_model_follows_the_soft_tissue_better_than_pose_alone(side_by_side)
         assert corr["Ours", split] > pose + 0.2, (split, corr)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 11: correlation 0.35 on the interpolation set (the true surface's 0.68)",
-)
 def test_full_model_correlates_with_the_soft_tissue(side_by_side):
-    """That correlation is at least 0.5 on both splits (issue 11)."""
+    """That correlation is at least 0.5 on both splits (issue 11; README: 0.61 and 0.89, the
+    true surface's own heights 0.68 and 0.98)."""
     corr = _correlations(side_by_side)
     for split in ("interpolation", "extrapolation"):
         assert corr["Ours", split] >= 0.5, (split, corr)
@@ -159,4 +145,4 @@ def test_full_model_uses_its_history(tutorial, shipped):
     soft regions gets measurably worse: the model reads the height derivatives."""
     model = shipped["tutorial"][0]
     for split in ("interpolation", "extrapolation"):
-        assert static_history_effect(model, tutorial, "B", split, every=10) > 1e-4  # 0.1 mm
+        assert static_history_effect(model, tutorial, "B", split, every=10) > 0.1  # mm
