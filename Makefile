@@ -5,6 +5,8 @@
 #               check, in fast mode
 #   make lab    the same .venv with the lab extras, the tutorial dataset, then JupyterLab
 #               at the first notebook
+#   make test-lab  JupyterLab in a real Chromium: every notebook, Run All Cells, checked
+#               (NOTEBOOKS="00 03" for some; needs a Chromium, see README); fast mode
 # and one for maintainers:
 #   make model      train the tutorial config and write the shipped model
 #   make baselines  the same for the two pose-only models of Table 1 (Pose, Pose+dPose)
@@ -17,10 +19,11 @@ PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch>=2.2
 RESTART ?=
+NOTEBOOKS ?=
 BIN := $(VENV)/bin
 TRAIN_FLAGS := $(if $(filter 1 yes true,$(RESTART)),--restart)
 
-.PHONY: setup data demo test model baselines evaluate lab
+.PHONY: setup data demo test test-lab model baselines evaluate lab
 
 setup: $(VENV)/.installed
 
@@ -55,6 +58,11 @@ baselines: data
 
 evaluate: data
 	$(BIN)/python -m minimal_autoavatar evaluate
+
+test-lab: data
+	$(BIN)/python -m pip install --quiet -e ".[dev,lab,browser]"
+	AUTOAVATAR_FAST=1 AUTOAVATAR_LAB_NOTEBOOKS="$(NOTEBOOKS)" $(BIN)/python -m pytest -m browser -s \
+		tests/test_lab_browser.py
 
 lab: data
 	$(BIN)/python -m pip install --quiet -e ".[dev,lab]"

@@ -31,7 +31,9 @@ dependencies:
   # lab
   - jupyterlab>=4.0
   - ipywidgets>=8.0
-  - trame-pyvista>=0.3
+  - anywidget>=0.9
+  - trame-pyvista>=0.3.6
   - jupyter-server-proxy>=4.0
+  - nest-asyncio2>=1.7
   - pip:
       - --no-deps -e .

@@ -34,5 +34,7 @@ dependencies:
   # lab
   - jupyterlab>=4.0
   - ipywidgets>=8.0
-  - trame-pyvista>=0.3
+  - anywidget>=0.9
+  - trame-pyvista>=0.3.6
   - jupyter-server-proxy>=4.0
+  - nest-asyncio2>=1.7

@@ -9,6 +9,18 @@
   off screen through EGL, so no X server is needed.
 
 matplotlib falls back to Agg when there is no display.
+
+One trap is handled here because this module is where the 3D stack comes in: Mesa's
+software OpenGL (llvmpipe, what EGL renders with on a machine without a GPU driver)
+loads the system's ``libLLVM`` into the process's *global* symbol scope. PyTorch's
+Linux CUDA wheels bring ``triton``, whose ``libtriton.so`` carries its own, newer LLVM
+with exported symbols; loaded after llvmpipe, its LLVM calls bind to the system's
+LLVM instead of its own and the process dies with a segmentation fault in a static
+initialiser (any ``torch.optim`` optimizer imports ``torch._dynamo``, which imports
+``triton``). Loaded first, as a Python extension with local symbols, it keeps its own
+LLVM and Mesa keeps the system's. :func:`setup` therefore imports ``triton`` (0.2 s)
+before the first render, when it is installed; ``tests/test_triton_llvm.py`` keeps the
+reduced reproduction.
 """
 
 from __future__ import annotations
@@ -35,8 +47,9 @@ def _headless() -> bool:
 def choose_backend() -> str:
     """The pyvista backend this process should use: ``"trame"`` or ``"static"``.
 
-    ``AUTOAVATAR_PYVISTA_BACKEND`` overrides the choice; CI and fast mode are static so
-    that nbval sees the same output every run.
+    ``AUTOAVATAR_PYVISTA_BACKEND`` overrides the choice; CI is static (and so is every
+    kernel the test suite starts: ``conftest.py``) so that nbval sees the same output every
+    run. Fast mode alone does not change it: a learner in JupyterLab gets the same widgets.
     """
     forced = os.environ.get("AUTOAVATAR_PYVISTA_BACKEND")
     if forced:
@@ -45,13 +58,26 @@ def choose_backend() -> str:
                 f"AUTOAVATAR_PYVISTA_BACKEND={forced!r}: use 'trame' (interactive) or 'static'."
             )
         return forced
-    from .settings import fast_mode
-
-    if os.environ.get("CI") or fast_mode() or not _in_notebook():
+    if os.environ.get("CI") or not _in_notebook():
         return "static"
     if importlib.util.find_spec("trame") is None or importlib.util.find_spec("trame_vtk") is None:
         return "static"
     return "trame"
+
+
+def load_triton_before_opengl() -> bool:
+    """Import ``triton`` now, before OpenGL can load the system's LLVM (module docstring).
+
+    Returns True when triton is installed (and is now loaded), False when it is not (the
+    CPU wheels of PyTorch have none, and then nothing can clash).
+    """
+    if "triton" in sys.modules:
+        return True
+    if importlib.util.find_spec("triton") is None:
+        return False
+    import triton  # noqa: F401  (loaded for its side effect: libtriton's own LLVM)
+
+    return True
 
 
 def setup() -> str:
@@ -59,6 +85,7 @@ def setup() -> str:
     global _BACKEND
     if _BACKEND is not None:
         return _BACKEND
+    load_triton_before_opengl()
     if _headless():
         # Without an X server VTK would first try X and warn; EGL renders directly.
         os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
@@ -70,6 +97,13 @@ def setup() -> str:
 
     backend = choose_backend()
     pv.OFF_SCREEN = backend == "static"
+    if backend == "trame" and "trame.widgets.vtklocal" not in sys.modules:
+        # The widgets render on the kernel's side (trame's remote view); VTK.wasm is not
+        # used. trame-pyvista enables trame-vtklocal whenever it imports, and that fetches
+        # the VTK.wasm bundle from gitlab.kitware.com on the first figure: a download no
+        # lesson asks for, and on a closed network a "Task exception was never retrieved"
+        # box under a figure. Without the import it is skipped (trame-pyvista allows that).
+        sys.modules["trame.widgets.vtklocal"] = None
     if _in_notebook():
         pv.set_jupyter_backend(backend)
     pv.global_theme.window_size = [640, 480]

@@ -117,4 +117,16 @@ def test_ci_runs_the_readme_test_command():
     readme = (ROOT / "README.md").read_text()
     ci = (ROOT / ".ci" / "run").read_text()
     assert "make test" in readme and "make demo" in readme
-    assert re.search(r"^make test\b", ci, re.M)
+    assert re.search(r"^make test$", ci, re.M), "CI runs `make test` as the README writes it"
+    assert "TORCH=" not in ci, "CI installs the PyTorch a newcomer gets, make's default"
+    assert re.search(r"^make test-lab\b", ci, re.M), "CI runs the browser test too"
+    assert "make test-lab" in readme
+
+
+def test_browser_test_is_left_out_of_make_test():
+    """tests/test_lab_browser.py runs under `make test-lab` only (it needs a Chromium)."""
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert "-m 'not browser'" in meta["tool"]["pytest"]["ini_options"]["addopts"]
+    assert "playwright" in " ".join(meta["project"]["optional-dependencies"]["browser"])
+    make = (ROOT / "Makefile").read_text()
+    assert re.search(r"pytest -m browser .*\n?.*tests/test_lab_browser\.py", make)
