@@ -66,10 +66,8 @@ def _chromium() -> str | None:
     """The browser to drive: AUTOAVATAR_CHROMIUM, a system Chromium, else Playwright's own."""
     if os.environ.get("AUTOAVATAR_CHROMIUM"):
         return os.environ["AUTOAVATAR_CHROMIUM"]
-    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
-        if shutil.which(name):
-            return shutil.which(name)
-    return None
+    names = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+    return next(filter(None, map(shutil.which, names)), None)
 
 
 def _free_port() -> int:
@@ -241,7 +239,6 @@ def test_run_all_cells_in_jupyterlab(lab, browser, path):
     url = f"{lab['base']}/lab/tree/notebooks/{path.name}?reset&token={lab['token']}"
     page.goto(url)
     page.wait_for_selector(".jp-Notebook .jp-CodeCell", timeout=120_000)
-    page.wait_for_selector(".jp-Notebook-ExecutionIndicator, .jp-Toolbar", timeout=60_000)
     time.sleep(2)  # the kernel connects
     seconds, failure = _run_all(page, n_code, lab["log"])
     frames = [f for f in page.frames if TRAME_PAGE.match(f.url)] if failure is None else []
