@@ -10,7 +10,8 @@
 # and one for maintainers:
 #   make model      train the tutorial config and write the shipped model
 #   make baselines  the same for the two pose-only models of Table 1 (Pose, Pose+dPose)
-#   make evaluate   every shipped model beside Template and Hold (outputs/evaluate)
+#   make evaluate   every shipped model beside Template and Hold: benchmarks/results/evaluate.md,
+#                   copied into README.md and benchmarks/RESULTS.md
 # model and baselines are safe to repeat: a finished run says so and is kept, an interrupted
 # one resumes, and an export already made from the same checkpoint is kept; RESTART=1 trains
 # from scratch (and so exports again), e.g. make model RESTART=1.
@@ -57,7 +58,8 @@ baselines: data
 	done
 
 evaluate: data
-	$(BIN)/python -m minimal_autoavatar evaluate
+	$(BIN)/python benchmarks/evaluate.py
+	$(BIN)/python benchmarks/results.py
 
 test-lab: data
 	$(BIN)/python -m pip install --quiet -e ".[dev,lab,browser]"

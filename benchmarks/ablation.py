@@ -1,27 +1,20 @@
 """What each departure of the tutorial recipe buys: short trainings, one change at a time.
 
-The tutorial model (`train.CONFIGS["tutorial"]`) departs from the paper in nine ways
-(`encoding.EncoderConfig`, `model.ModelConfig`, `train.StageConfig`): the encoder sees 12
-frames of heights but the poses of the last 3 only (``pose_history``) and the skin's
-acceleration along its normals (``with_skin_acceleration``); it predicts a change of the heights and
-the decoder's prior sits at the last heights plus that change (``predict_change``: a zero
-network is Hold); the history's missing heights are filled (``fill_holes``); the prior
-heights, not those measured on the predicted SDF, are fed back (``feed_back_prior``); the
-model is trained on the heights read along the observer rays (losses "prior" and "sdf")
-instead of Eq. (3) ("igr"); the first stage sees histories corrupted by noise
-(``history_noise``); the second trains the prior heights on the model's own 6-step rollouts;
-the third trains the decoder alone (``frozen=("encoder",)``). The recipe shipped before
-(one step through the SDF and then 2-step rollouts, all from noisy histories) is a variant
-too. Each variant below trains on the tutorial dataset from scratch for a fraction of the
-tutorial budget (``--scale``, default 0.25 of the iterations of each stage), and all are
-evaluated side by side with Hold by `evaluate.evaluate` in heights space (no meshes): the
-heights read back from the predicted SDF after 1, 8 and 30 rollout steps against the scan's
-and the true surface's heights, both splits; how the 8-step rollouts move (the correlation
-with the true soft tissue's changes and the fraction of sign flips,
-`evaluate.dynamics_stats`); and the effect of a static history (H_t repeated, zero
-derivatives) on the 1-step error of the soft regions.
+The tutorial model (`train.CONFIGS["tutorial"]`) departs from the paper in the ways that
+benchmarks/RESULTS.md tabulates ("Departures from the paper"); each variant below undoes
+one of them, or changes one stage of the recipe. Each trains on the tutorial dataset from
+scratch for a fraction of the tutorial budget (``--scale``, default 0.25 of the iterations
+of each stage), and all are evaluated side by side with Hold by `evaluate.evaluate` in
+heights space (no meshes): the heights read back from the predicted SDF after 1, 8 and 30
+rollout steps against the scan's and the true surface's heights, both splits; how the
+8-step rollouts move (the correlation with the true soft tissue's changes and the fraction
+of sign flips, `evaluate.dynamics_stats`); and the effect of a static history (H_t
+repeated, zero derivatives) on the 1-step error of the soft regions.
 
-    python benchmarks/ablation.py [--scale 0.25] [--variants all] [--out outputs/ablation]
+    python benchmarks/ablation.py [--scale 0.25] [--variants all]
+
+All variants at the default scale write benchmarks/results/ablation.md (`results.write`);
+a subset or another scale prints its table only.
 """
 
 from __future__ import annotations
@@ -31,6 +24,8 @@ import dataclasses
 import tempfile
 import time
 from pathlib import Path
+
+import results
 
 from data_synth.dataset import Dataset
 from minimal_autoavatar.evaluate import Reference, evaluate, static_history_effect
@@ -111,8 +106,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scale", type=float, default=0.25, help="of each stage's iterations")
     parser.add_argument("--variants", nargs="*", default=None, help="names (default: all)")
-    parser.add_argument("--out", type=Path, default=Path("outputs/ablation"))
     args = parser.parse_args(argv)
+    t_all, c_all = time.perf_counter(), time.process_time()
     ds = Dataset("tutorial")
     configs = variants(args.scale)
     names = args.variants or list(configs)
@@ -165,9 +160,9 @@ def main(argv=None) -> int:
             )
     table = "\n".join(lines) + "\n"
     print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "ablation.md").write_text(table)
-    print(f"wrote {args.out / 'ablation.md'}")
+    if args.variants is None and args.scale == parser.get_default("scale"):
+        wall, cpu = time.perf_counter() - t_all, time.process_time() - c_all
+        results.write("ablation", table, "python benchmarks/ablation.py", wall, cpu)
     return 0
 
 

@@ -32,7 +32,8 @@ from pathlib import Path
 
 import nbformat
 
-from minimal_autoavatar import course, grading
+from minimal_autoavatar.course import grading
+from minimal_autoavatar.course import notebooks as nbtools
 
 TESTS = Path(__file__).resolve().parent.parent / "tests"
 PASSING = ("solved", "solved_py", "mallory")
@@ -55,7 +56,7 @@ def _mistakes(number: str) -> dict[str, list]:
     return out
 
 
-def _mistake_cell(ex: course.Exercise, func: str, wrong) -> str:
+def _mistake_cell(ex: nbtools.Exercise, func: str, wrong) -> str:
     """An exercise cell whose function is ``wrong``, loaded from the file that defines it."""
     path = Path(wrong.__code__.co_filename)
     return (
@@ -69,7 +70,7 @@ def _mistake_cell(ex: course.Exercise, func: str, wrong) -> str:
     )
 
 
-def _trim(nb: nbformat.NotebookNode, exercises: list[course.Exercise]) -> nbformat.NotebookNode:
+def _trim(nb: nbformat.NotebookNode, exercises: list[nbtools.Exercise]) -> nbformat.NotebookNode:
     """The imports of the first code cell, then only the exercise and check cells."""
     first = next(i for i, c in enumerate(nb.cells) if c.cell_type == "code")
     tree = ast.parse(nb.cells[first].source)
@@ -89,19 +90,19 @@ def make_class(folder: Path, notebooks: list[Path], full: bool = False) -> dict:
     wrong_plans: list[dict] = []
     for path in notebooks:
         nb = nbformat.read(path, as_version=4)
-        exercises = course.find_exercises(nb, str(path))
+        exercises = nbtools.find_exercises(nb, str(path))
         if not full:
             nb = _trim(nb, exercises)
-            exercises = course.find_exercises(nb, str(path))
+            exercises = nbtools.find_exercises(nb, str(path))
         first = next(i for i, c in enumerate(nb.cells) if c.cell_type == "code")
         plans["solved"][path.name] = nb
-        plans["solved_py"][path.stem + ".py"] = course.write_percent(nb)
-        plans["stub"][path.name] = course.learner_notebook(nb, str(path))
+        plans["solved_py"][path.stem + ".py"] = nbtools.write_percent(nb)
+        plans["stub"][path.name] = nbtools.learner_notebook(nb, str(path))
         for name, source in [
             ("endless", "while True:\n    pass"),
             ("crash", "import os\nos._exit(1)"),
         ]:
-            bad = nbformat.from_dict(course.learner_notebook(nb, str(path)))
+            bad = nbformat.from_dict(nbtools.learner_notebook(nb, str(path)))
             bad.cells.insert(first + 2, nbformat.v4.new_code_cell(source))
             plans[name][path.name] = bad
         plans["invalid"][path.name] = '{"cells": [ this is not JSON'
@@ -151,7 +152,7 @@ def main() -> int:
     parser.add_argument("--timeout", type=float, default=120, help="seconds per notebook")
     parser.add_argument("--out", type=Path, help="keep the reports here")
     args = parser.parse_args()
-    paths = sorted(course.NOTEBOOKS.glob("*.ipynb"))
+    paths = sorted(nbtools.NOTEBOOKS.glob("*.ipynb"))
     if args.notebooks:
         paths = [p for p in paths if p.name[:2] in {n.zfill(2) for n in args.notebooks}]
     with tempfile.TemporaryDirectory(prefix="grade-bench-") as tmp:

@@ -16,14 +16,17 @@ offsets, and ``flips``. So the table says how long a history the tutorial model 
 
     python benchmarks/history_length.py [--histories 3 5 8 12 16] [--subject B]
 
-About a minute on 2 cores.
+About a minute on 2 cores. With the default arguments it writes
+benchmarks/results/history_length.md (`results.write`), which benchmarks/RESULTS.md includes.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
+import results
 import torch
 
 from data_synth.body import pose_template
@@ -97,12 +100,13 @@ def rollout_scores(motions, clips, soft, body, coef, T, with_acc) -> dict[str, f
     return {k: float(np.mean([r[k] for r in rows])) for k in ("corr", "flips")}
 
 
-def main() -> None:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--histories", type=int, nargs="+", default=[3, 5, 8, 12, 16])
     ap.add_argument("--subject", default="B")
     ap.add_argument("--preset", default="tutorial")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    t0, c0 = time.perf_counter(), time.process_time()
     ds = Dataset(args.preset)
     tpl = ds.template(args.subject)
     body = ~tpl.part_mask(*FROZEN_PARTS)
@@ -114,13 +118,15 @@ def main() -> None:
     d_scan = torch.cat([(m.heights[1:] - m.heights[:-1])[:, soft].flatten() for m in train])
     found = torch.cat([(~(m.missing[1:] | m.missing[:-1]))[:, soft].flatten() for m in train])
     d_true = torch.cat([(m.offsets[1:] - m.offsets[:-1])[:, soft].flatten() for m in train])
-    print(
-        f"soft regions, training frames: the scan's heights move {1e3 * d_scan[found].std():.2f} "
-        f"mm per frame (std), the true soft tissue {1e3 * d_true.std():.2f} mm per frame\n"
-    )
-    print("| history T | skin acceleration | interp corr | extrap corr | interp flips |"
-          " extrap flips |")  # fmt: skip
-    print("| --- | --- | --- | --- | --- | --- |")
+    lines = [
+        f"Soft regions, training frames: the scan's heights move {1e3 * d_scan[found].std():.2f} "
+        f"mm per frame (std), the true soft tissue {1e3 * d_true.std():.2f} mm per frame.",
+        "",
+        "| history T | skin acceleration | interp corr | extrap corr | interp flips "
+        "| extrap flips |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    print("\n".join(lines), flush=True)
     for T in args.histories:
         for with_acc in (False, True):
             coef = fit(motions, clips["train"], soft, T, with_acc)
@@ -129,12 +135,18 @@ def main() -> None:
                 for k in ("interpolation", "extrapolation")
             }
             i, e = s["interpolation"], s["extrapolation"]
-            print(
+            lines.append(
                 f"| {T} | {'yes' if with_acc else 'no'} | {i['corr']:.2f} | {e['corr']:.2f} | "
-                f"{100 * i['flips']:.0f} % | {100 * e['flips']:.0f} % |",
-                flush=True,
+                f"{100 * i['flips']:.0f} % | {100 * e['flips']:.0f} % |"
             )
+            print(lines[-1], flush=True)
+    defaults = {a.dest: a.default for a in ap._actions if a.dest != "help"}
+    if vars(args) == defaults:
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        results.write("history_length", "\n".join(lines), "python benchmarks/history_length.py",
+                      wall, cpu)  # fmt: skip
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import nbformat
 
-from minimal_autoavatar import course, settings
+from minimal_autoavatar import settings
+from minimal_autoavatar.course import notebooks as nbtools
 
 CPU_CELL = (
     "import resource as _r\n"
@@ -45,7 +46,7 @@ def time_notebook(path: Path, fast: bool, timeout: float) -> tuple[float, float]
         work = Path(tmp) / "notebooks"
         shutil.copytree(path.parent, work, ignore=shutil.ignore_patterns("outputs", ".*"))
         start = time.perf_counter()
-        run = course.run_notebook(nb, work, timeout, env=env, final=CPU_CELL)
+        run = nbtools.run_notebook(nb, work, timeout, env=env, final=CPU_CELL)
         wall = time.perf_counter() - start
     if run.status != "completed" or run.errors:
         raise RuntimeError(f"{path.name}: {run.describe()}; errors: {run.errors}")
@@ -64,7 +65,7 @@ def main() -> int:
     args = parser.parse_args()
     if args.repeat < 1:
         parser.error(f"--repeat {args.repeat}: give at least 1 run per notebook.")
-    paths = args.notebooks or sorted(course.NOTEBOOKS.glob("*.ipynb"))
+    paths = args.notebooks or sorted(nbtools.NOTEBOOKS.glob("*.ipynb"))
     print(f"{os.cpu_count()} CPUs, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
     raw: dict = {}
     for mode in args.mode:

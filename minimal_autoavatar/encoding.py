@@ -36,7 +36,8 @@ frame to frame than the tissue moves, three frames cannot tell where the tissue 
 many frames can, while the pose channels, 99 per frame, would swamp the UV map); and
 ``with_skin_acceleration`` feeds g(n_k . a_k), the acceleration of the posed template along
 its normal (`skin_acceleration_features`), the push that makes soft tissue jiggle, which the
-localized pose derivatives give only implicitly.
+localized pose derivatives give only implicitly (benchmarks/RESULTS.md, "Departures from
+the paper").
 
 `DynamicFeatureEncoder` puts it together: these channels are splatted into the UV map
 (`minimal_autoavatar.uv`), a UNet (`minimal_autoavatar.unet`) turns them into the feature
@@ -379,6 +380,19 @@ def skin_acceleration_features(verts: torch.Tensor, normals: torch.Tensor) -> to
     return g_transform(along).movedim(-2, -1)
 
 
+def resolve_pose_history(history: int, pose_history: int | None) -> int:
+    """P, the pose derivatives the encoder takes: ``pose_history``, or all T = ``history``
+    when it is None (the paper). Raises ValueError outside [1, T]."""
+    if pose_history is None:
+        return history
+    if not 1 <= pose_history <= history:
+        raise ValueError(
+            f"pose_history must be None (all T frames, the paper) or lie in [1, T] = "
+            f"[1, {history}], got {pose_history}."
+        )
+    return pose_history
+
+
 def vertex_input_channels(
     num_joints: int,
     history: int,
@@ -390,7 +404,7 @@ def vertex_input_channels(
 ) -> int:
     """Number of channels returned by `vertex_inputs` with the same switches (and, with
     ``with_skin_acceleration``, the `skin_acceleration_features` of the pose window)."""
-    P = history if pose_history is None else pose_history
+    P = resolve_pose_history(history, pose_history)
     c = pose_channels(num_joints, P, with_pose_derivatives)
     if with_heights:
         c += height_channels(history, with_height_derivatives)
@@ -423,12 +437,7 @@ def vertex_inputs(
     with_pose_derivatives=False); Pose+dPose = (H=None); the full model = defaults.
     """
     T = quats.shape[-3] - 1
-    if pose_history is not None and not 1 <= pose_history <= T:
-        raise ValueError(
-            f"pose_history must lie in [1, T] = [1, {T}] (the T + 1 poses passed), got "
-            f"{pose_history}."
-        )
-    P = T if pose_history is None else pose_history
+    P = resolve_pose_history(T, pose_history)
     pose = pose_features(
         quats[..., T - P :, :, :], root_trans[..., T - P :, :], weights, W, with_pose_derivatives
     )
@@ -465,9 +474,6 @@ class EncoderConfig:
     uv_resolution: R of the UV map, divisible by 2^unet_depth (paper: 256).
     unet_depth, unet_width: the UNet's down levels and full-resolution width (`UNetConfig`).
     feature_channels: C, the channels of Z (paper: 64).
-    change_channel: one more output channel, after the C features: the change of the heights
-        that `model.AutoAvatar` adds to the last heights (`model.ModelConfig.predict_change`;
-        not in the paper).
     pose_history: P, the pose channels take the newest P + 1 of the T + 1 poses only (None:
         all, P = T, the paper). Lets the heights reach back further than the poses. Not in
         the paper.
@@ -484,7 +490,6 @@ class EncoderConfig:
     unet_depth: int = 4
     unet_width: int = 64
     feature_channels: int = 64
-    change_channel: bool = False
     pose_history: int | None = None
     with_skin_acceleration: bool = False
 
@@ -495,11 +500,7 @@ class EncoderConfig:
                 f"EncoderConfig.history must be >= {need} for these inputs (a derivative "
                 f"needs two frames), got {self.history}."
             )
-        if self.pose_history is not None and not 1 <= self.pose_history <= self.history:
-            raise ValueError(
-                f"EncoderConfig.pose_history must be None or in [1, history = "
-                f"{self.history}], got {self.pose_history}."
-            )
+        resolve_pose_history(self.history, self.pose_history)
         if self.with_skin_acceleration and self.poses_used < 3:
             raise ValueError(
                 "EncoderConfig.with_skin_acceleration needs at least 3 poses for a second "
@@ -512,14 +513,9 @@ class EncoderConfig:
             )
 
     @property
-    def out_channels(self) -> int:
-        """Channels per vertex that the encoder returns: C, and the change channel if any."""
-        return self.feature_channels + int(self.change_channel)
-
-    @property
     def poses_used(self) -> int:
         """How many of the T + 1 poses the pose channels see: P + 1."""
-        return (self.history if self.pose_history is None else self.pose_history) + 1
+        return resolve_pose_history(self.history, self.pose_history) + 1
 
     @property
     def in_channels(self) -> int:
@@ -566,15 +562,20 @@ class DynamicFeatureEncoder(nn.Module):
 
     config: EncoderConfig. template: the body (`data_synth.body.Template`: its skinning
     ``weights`` (V, J) and UV atlas ``uv``, ``uv_faces``, ``uv_to_vert``). parents: the J
-    joints' parents (`data_synth.skeleton.PARENTS`), for W of Eq. (2).
+    joints' parents (`data_synth.skeleton.PARENTS`), for W of Eq. (2). extra_channels:
+    channels the UNet returns after the C features (`model.AutoAvatar` asks for one, the
+    change of the heights, with `model.ModelConfig.predict_change`; not in the paper).
 
     Attributes: ``uv`` (the template's UVRasterizer at config.uv_resolution), ``unet``,
     ``weights`` and ``W`` (buffers), ``template`` (posed for the skin acceleration).
     """
 
-    def __init__(self, config: EncoderConfig, template, parents: Sequence[int]):
+    def __init__(
+        self, config: EncoderConfig, template, parents: Sequence[int], extra_channels: int = 0
+    ):
         super().__init__()
         self.config = config
+        self.out_channels = config.feature_channels + extra_channels
         self.template = template
         W = joint_association_matrix(parents)
         check_shape("template.weights", template.weights, (-1, W.shape[0]))
@@ -586,7 +587,7 @@ class DynamicFeatureEncoder(nn.Module):
         self.unet = UNet(
             UNetConfig(
                 in_channels=config.in_channels,
-                out_channels=config.out_channels,
+                out_channels=self.out_channels,
                 depth=config.unet_depth,
                 width=config.unet_width,
             )
@@ -644,12 +645,11 @@ class DynamicFeatureEncoder(nn.Module):
             config.with_heights is False.
         quats: (..., T+1, 24, 4) unit local joint rotations p_{t-T+1} ... p_{t+1}.
         root_trans: (..., T+1, 3) root translations, metres.
-        Returns Z (..., V, C) float32 in (-1, 1), C = config.out_channels (the features, and
-        with config.change_channel the change channel last); all zero before training (the
-        UNet's zero-initialised head).
+        Returns Z (..., V, C + extra_channels) float32 in (-1, 1) (the features, then the
+        extra channels); all zero before training (the UNet's zero-initialised head).
         """
         x = self.vertex_inputs(H, quats, root_trans)  # (..., V, C_in)
         x_uv = self.uv.splat(x)  # (..., C_in, R, R), Sec. 3.2: "map ... to UV space"
         R = self.config.uv_resolution
         z_uv = self.unet(x_uv.reshape(-1, x_uv.shape[-3], R, R))  # Z_uv
-        return self.uv.resample(z_uv).reshape(*x.shape[:-1], self.config.out_channels)
+        return self.uv.resample(z_uv).reshape(*x.shape[:-1], self.out_channels)

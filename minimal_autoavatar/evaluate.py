@@ -333,6 +333,42 @@ class Evaluation:
             )
         return "\n".join(lines) + "\n"
 
+    def tables(self) -> str:
+        """The report's Markdown: per split, one row per predictor and one column per
+        rollout length, "scan to prediction (heights vs true surface)" in mm, the lowest
+        scan distance of a column in bold, then the noise floor (the true surface's scan
+        distance) and the rollouts averaged; then the dynamics table of `markdown`."""
+        out = []
+        for split in dict.fromkeys(r["split"] for r in self.steps):
+            rows = [r for r in self.steps if r["split"] == split]
+            names = list(dict.fromkeys(r["predictor"] for r in rows))
+            ks = sorted({r["k"] for r in rows})
+            cell = {(r["predictor"], r["k"]): r for r in rows}
+            best = {
+                k: min((cell[n, k]["scan_mm"] for n in names if (n, k) in cell), default=None)
+                for k in ks
+            }
+            out += [
+                f"| {split} | " + " | ".join(f"{k} step{'s' * (k > 1)}" for k in ks) + " |",
+                "| --- |" + " --- |" * len(ks),
+            ]
+            for n in names:
+                cells = []
+                for k in ks:
+                    r = cell.get((n, k))
+                    text = "-" if r is None else f"{r['scan_mm']:.2f} ({r['oracle_mm']:.2f})"
+                    cells.append(
+                        f"**{text}**" if r is not None and r["scan_mm"] == best[k] else text
+                    )
+                out.append(f"| {n} | " + " | ".join(cells) + " |")
+            first = names[0]
+            out.append("| noise floor | " + " | ".join(
+                f"{cell[first, k]['floor_mm']:.2f}" for k in ks) + " |")  # fmt: skip
+            out.append("| rollouts | " + " | ".join(str(cell[first, k]["n"]) for k in ks) + " |")
+            out.append("")
+        dynamics = self.markdown().split("\n\n", 1)[1]
+        return "\n".join(out) + "\n" + dynamics
+
     def write(self, out: Path) -> list[Path]:
         """evaluation.md, steps.csv and dynamics.csv in ``out``; returns their paths."""
         out = Path(out)

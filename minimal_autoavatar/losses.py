@@ -1,4 +1,4 @@
-"""Implicit geometric regularization (IGR): training an SDF straight from raw scans.
+"""The training objectives: the paper's IGR losses (Eq. 3) and the tutorial's heights losses.
 
 A raw scan has holes, noise and outliers, and it is a union of per-camera patches, not a
 watertight mesh: it has no inside and no outside, so no ground-truth occupancy or signed
@@ -26,16 +26,29 @@ points are clamped to it.
 
 Shapes: points are (..., N, 3) in metres, SDF values (..., N) in metres; the leading
 dimensions are frames of a batch.
+
+The heights objectives (not in the paper; the shipped model is trained with them, see
+benchmarks/RESULTS.md, "Departures from the paper"): the quantity the autoregression feeds
+back is the signed heights along the observer rays (`observer`), so the model can be trained
+on them directly against the heights measured on the raw scan (`targets.scan_heights`):
+
+    L_hp = mean_j |h_j - h*_j|                          the prior heights (`prior_heights_loss`)
+    L_hs = mean_{j, s} |f(v_j + (h*_j + s) n_j) - s|    the SDF along each ray (`heights_loss`)
+
+over the vertices j whose scan height was found, s in HEIGHT_OFFSETS. `history_noise`
+corrupts a ground-truth history as a rollout's own errors would (training noise).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 
 from geometry3d import check_shape
+from minimal_autoavatar.encoding import missing_heights
 
 __all__ = [
     "SamplingConfig",
@@ -54,6 +67,11 @@ __all__ = [
     "LAMBDA_IGR",
     "LAMBDA_O",
     "GAMMA",
+    "HEIGHT_OFFSETS",
+    "prior_heights_loss",
+    "heights_loss",
+    "NOISE_SMOOTHING",
+    "history_noise",
 ]
 
 LAMBDA_IGR = 1.0  # Eq. (3)
@@ -281,3 +299,93 @@ def igr_losses(
     }
     terms["total"] = sum(w * t for w, t in zip(weights, terms.values(), strict=True))
     return terms
+
+
+# ------------------------------------------------- the tutorial's heights objectives
+
+
+HEIGHT_OFFSETS = (-0.005, 0.0, 0.005)  # metres along each observer ray, for heights_loss
+
+
+def _found(target: torch.Tensor, h_min: float, h_max: float) -> torch.Tensor:
+    """(V,) bool: the target heights that were found on the scan (not h_min, not h_max)."""
+    return ~missing_heights(target, h_min) & (target < h_max - 1e-6)
+
+
+def _one_frame_target(pred, target: torch.Tensor) -> torch.Tensor:
+    check_shape("target", target, (pred.verts.shape[-2],), "Pass the (V,) heights of one frame.")
+    if target.dim() != 1:
+        raise ValueError(
+            f"target must be the (V,) heights of one frame, got {tuple(target.shape)}."
+        )
+    return target.to(pred.verts)
+
+
+def prior_heights_loss(pred, target: torch.Tensor, h_min: float, h_max: float) -> torch.Tensor:
+    """L_hp = mean |h_j - h*_j| of the prior heights over the vertices whose target was found.
+
+    pred: a one-frame `model.Prediction` with prior heights (``ModelConfig.predict_change``).
+    target: (V,) the heights measured on the frame's raw scan (`targets.scan_heights`),
+    metres; those at h_min (no crossing: holes, silhouettes) or h_max are left out.
+    Returns a scalar, metres. Trains the encoder's change dH directly; the decoder is not
+    evaluated, so an iteration costs the encoder alone. Not in the paper.
+    """
+    if pred.prior_heights is None:
+        raise ValueError(
+            "prior_heights_loss needs prior heights: build the model with predict_change=True, "
+            'or leave "prior" out of the stage\'s losses.'
+        )
+    target = _one_frame_target(pred, target)
+    return (pred.prior_heights - target).abs()[_found(target, h_min, h_max)].mean()
+
+
+def heights_loss(
+    pred, target: torch.Tensor, h_min: float, h_max: float, offsets=HEIGHT_OFFSETS
+) -> torch.Tensor:
+    """L_hs: along every observer ray, the SDF is the signed distance to the scan's crossing.
+
+    pred: a one-frame `model.Prediction` (verts, normals (V, 3)). target: (V,) as in
+    `prior_heights_loss`. offsets: s, metres.
+    Returns mean over the found targets j and the offsets s of |f(v_j + (h*_j + s) n_j) - s|,
+    a scalar in metres: zero when the observer-point search on the predicted SDF reads back
+    the scan's heights, with a unit slope across them. Not in the paper: it trains the model
+    on the very quantity that the autoregression feeds back, at about 3 V points, without
+    the second derivatives of the Eikonal term (several times cheaper than Eq. (3)).
+    """
+    target = _one_frame_target(pred, target)
+    valid = _found(target, h_min, h_max)
+    s = torch.as_tensor(offsets, dtype=target.dtype, device=target.device)
+    h = target[valid][:, None] + s  # (M, S)
+    q = pred.verts[valid][:, None, :] + h[..., None] * pred.normals[valid][:, None, :]
+    f = pred(q.reshape(-1, 3)).reshape(h.shape)
+    return (f - s).abs().mean()
+
+
+NOISE_SMOOTHING = 8  # neighbour-averaging sweeps that make `history_noise` smooth
+
+
+def history_noise(
+    H: torch.Tensor, faces: torch.Tensor, sigma: float, h_min: float, generator: torch.Generator
+) -> torch.Tensor:
+    """H plus a random walk over its frames, smooth over the body (training noise).
+
+    H: (T, M) history heights, metres. faces: (F, 3) the template's triangles. sigma: the
+    standard deviation of the noise on the last frame, metres. Each frame adds an
+    independent increment of std sigma / sqrt(T) to the walk, so the derivatives are noisy
+    too, not only the levels; each increment is white noise averaged NOISE_SMOOTHING times
+    over the mesh neighbours (a blob a few edges wide, like a drift of the read-back
+    heights, not a per-vertex speckle the encoder's UV grid would blur away) and rescaled.
+    The missing heights (h_min) stay missing. Returns (T, M).
+    """
+    T, M = H.shape
+    e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).to(H.device)
+    src, dst = torch.cat((e[:, 0], e[:, 1])), torch.cat((e[:, 1], e[:, 0]))
+    deg = torch.zeros(M, dtype=H.dtype, device=H.device).index_add_(
+        0, dst, torch.ones_like(dst, dtype=H.dtype)
+    )
+    x = torch.randn(T, M, generator=generator).to(H)
+    for _ in range(NOISE_SMOOTHING):
+        x = 0.5 * x + 0.5 * torch.zeros_like(x).index_add_(1, dst, x[:, src]) / deg.clamp_min(1)
+    x = x / x.std(dim=1, keepdim=True).clamp_min(1e-12) * (sigma / math.sqrt(T))
+    noisy = H + x.cumsum(dim=0)
+    return torch.where(missing_heights(H, h_min), H, noisy)

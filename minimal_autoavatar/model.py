@@ -29,8 +29,8 @@ Three departures from the paper, switched on in the ``tutorial`` training config
   alone, heights from the template). With a zero network the surface is the last heights
   reposed at p_{t+1}, the `Hold` predictor, and the network learns the change, as learned
   simulators predict accelerations rather than positions. The ``tutorial`` config trains
-  the prior heights on the next scan's heights (`train.prior_heights_loss`) and the SDF
-  along the observer rays (`train.heights_loss`).
+  the prior heights on the next scan's heights (`losses.prior_heights_loss`) and the SDF
+  along the observer rays (`losses.heights_loss`).
 * ``fill_holes``: missing heights (h_min, no crossing) of the history are filled from their
   neighbours (`encoding.fill_missing_heights`) before the encoder sees them.
 * ``feed_back_prior``: the heights fed back to the next step are the prior heights H_t + dH
@@ -39,9 +39,11 @@ Three departures from the paper, switched on in the ``tutorial`` training config
   the observer rays and its prior averages neighbouring tangent planes
   (`decoder.template_plane_distance`), so a surface read back and fed back can lose a little
   detail at every step and the loss compounds; the prior heights are what
-  `train.prior_heights_loss` trains, one step at a time, so the history keeps what the
-  training saw. Measured on the shipped model in
-  notebook 05 and `benchmarks/ablation.py`.
+  `losses.prior_heights_loss` trains, one step at a time, so the history keeps what the
+  training saw.
+
+What each of them buys is measured by `benchmarks/ablation.py` (benchmarks/RESULTS.md,
+"Departures from the paper").
 """
 
 from __future__ import annotations
@@ -89,9 +91,10 @@ class ModelConfig:
     encoder, decoder: the two halves' configurations; their feature channels must agree.
     h_min, h_max: the signed-height range, metres (paper: [-2 cm, 8 cm]).
     height_samples, height_iters: the observer-point search (`observer.signed_heights`).
-    predict_change: the encoder predicts a change of the heights, and the decoder's template
-        prior sits at the last heights plus that change (module docstring; needs
-        encoder.change_channel and decoder.template_prior). Not in the paper.
+    predict_change: the encoder predicts a change of the heights (one more output channel),
+        and the decoder's template prior sits at the last heights plus that change (module
+        docstring): the one switch of that departure, it turns decoder.template_prior on.
+        Not in the paper.
     fill_holes: fill the missing heights of the history before encoding. Not in the paper.
     feed_back_prior: the autoregression feeds back the prior heights H_t + dH instead of the
         heights measured on the predicted SDF (module docstring; needs predict_change and
@@ -114,15 +117,11 @@ class ModelConfig:
                 f"the encoder makes {self.encoder.feature_channels} feature channels but the "
                 f"decoder expects {self.decoder.feature_channels}: set both to the same C."
             )
-        if self.predict_change and not (
-            self.encoder.change_channel and self.decoder.template_prior
-        ):
-            raise ValueError(
-                "predict_change needs EncoderConfig(change_channel=True) and "
-                "DecoderConfig(template_prior=True): use model_config(..., predict_change=True)."
+        if self.predict_change and not self.decoder.template_prior:
+            # the prior heights are where the decoder's template prior sits
+            object.__setattr__(
+                self, "decoder", dataclasses.replace(self.decoder, template_prior=True)
             )
-        if self.encoder.change_channel and not self.predict_change:
-            raise ValueError("EncoderConfig.change_channel is only used with predict_change.")
         if self.feed_back_prior and not (self.predict_change and self.encoder.with_heights):
             raise ValueError(
                 "feed_back_prior feeds back the prior heights H_t + dH: it needs "
@@ -170,10 +169,8 @@ def model_config(
     if size not in DECODER_SIZES:
         raise ValueError(f"size must be one of {list(DECODER_SIZES)}, got {size!r}.")
     return ModelConfig(
-        encoder=encoder_config(variant, size, change_channel=predict_change, **encoder_overrides),
-        decoder=dataclasses.replace(
-            DECODER_SIZES[size], template_prior=template_prior or predict_change
-        ),
+        encoder=encoder_config(variant, size, **encoder_overrides),
+        decoder=dataclasses.replace(DECODER_SIZES[size], template_prior=template_prior),
         predict_change=predict_change,
         fill_holes=fill_holes,
         feed_back_prior=feed_back_prior and variant == "Ours",
@@ -234,7 +231,9 @@ class AutoAvatar(nn.Module):
             raise TypeError(f"config must be a ModelConfig (model_config()), got {type(config)}.")
         self.config = config
         self.template = template
-        self.encoder = DynamicFeatureEncoder(config.encoder, template, parents)
+        # with predict_change, one channel more: the change of the heights
+        extra = int(config.predict_change)
+        self.encoder = DynamicFeatureEncoder(config.encoder, template, parents, extra)
         self.decoder = SDFDecoder(config.decoder)
         self.register_buffer("knn_idx", template.knn_idx.clone(), persistent=False)
         self.register_buffer("frozen_mask", template.part_mask(*FROZEN_PARTS), persistent=False)

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from minimal_autoavatar.evaluate import evaluate
+from minimal_autoavatar.evaluate import STEPS, Evaluation, Reference, evaluate
 from minimal_autoavatar.train import (
     CHECKPOINT_FORMAT,
     CheckpointError,
@@ -53,6 +53,7 @@ __all__ = [
     "load_shipped",
     "load_tutorial_model",
     "check_shipped",
+    "evaluate_shipped",
 ]
 
 MODELS = Path(__file__).parent / "models"
@@ -169,3 +170,26 @@ def check_shipped(model, dataset, metadata: dict) -> tuple[dict, dict]:
     config = TrainConfig.from_dict(metadata["config"])
     recorded = {k: metadata["metadata"]["check"][k] for k in ("scan_mm", "oracle_mm")}
     return recorded, _check(model, dataset, config.subject)
+
+
+def evaluate_shipped(
+    dataset=None,
+    steps=STEPS,
+    resolution: int | None = 128,
+    max_rollouts: int | None = None,
+    progress: bool = False,
+) -> Evaluation:
+    """Table 1 on the tutorial data: Template, Hold and every shipped model (the full one
+    last) on the same rollouts of both splits (`evaluate.evaluate`, its arguments)."""
+    from data_synth.dataset import Dataset
+
+    dataset = dataset or Dataset("tutorial")
+    loaded = [load_shipped(name, dataset) for name in SHIPPED_NAMES]
+    subject = loaded[0][1]["config"]["subject"]
+    tpl = dataset.template(subject)
+    models = [model for model, _ in loaded]
+    predictors = [Reference("template", tpl), Reference("hold", tpl), *models[::-1]]
+    return evaluate(
+        predictors, dataset, subject, steps=steps, resolution=resolution,
+        max_rollouts=max_rollouts, progress=progress,
+    )  # fmt: skip

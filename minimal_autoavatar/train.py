@@ -14,25 +14,17 @@ Adam, batch size 1 (one frame of one sequence of the training split per iteratio
 learning rates of the paper for the ``paper`` config. Configurations (`CONFIGS`):
 
 * ``tiny``: the tiny dataset and a miniature network; a few seconds; for tests.
-* ``tutorial``: the tutorial dataset, the tutorial-size network, 10 minutes of iterations
-  on a 2-core CPU (15 with the export: README); the shipped model
-  (``minimal_autoavatar/models/tutorial.pt``). Trained with the paper's two stages and
-  objective at this budget, the model lost to Hold (the last heights, reposed) and ignored
-  its history, so it departs from the paper (each departure is measured by
-  ``benchmarks/ablation.py``): the encoder sees HEIGHTS_HISTORY = 12 frames of heights,
-  the poses of the last 3 and the skin's acceleration along its normals
-  (`encoding.EncoderConfig`: on raw scans three frames of heights cannot tell where the
-  tissue is going, ``benchmarks/history_length.py``); the model predicts the change of the heights,
-  fills the history's holes and feeds back its prior heights (`model.ModelConfig`), and it
-  is trained on the heights that the autoregression feeds back (`prior_heights_loss`,
-  `heights_loss`) instead of Eq. (3), in three stages: the prior heights one step ahead of
-  histories corrupted by noise (`history_noise`, HISTORY_NOISE: it learns to pull a drifting
-  history back; no decoder, fast); the prior heights on its own 6-step rollouts without
-  noise (a model that has only seen noisy histories averages them, and on its own smooth
-  history that average zigzags); then the decoder alone, the encoder frozen, learns to read
-  that prior back through the SDF (`heights_loss`), so the SDF stages do not undo what the
-  rollouts taught the encoder. Each stage runs at a learning rate that stays stable (at
-  1e-3 the change channel's tanh saturated and never recovered).
+* ``tutorial``: the tutorial dataset, the tutorial-size network, trained on a 2-core CPU
+  (the time it took is in ``tutorial.json``); the shipped model
+  (``minimal_autoavatar/models/tutorial.pt``). It departs from the paper, each departure a
+  config field and an ablation row (benchmarks/RESULTS.md, "Departures from the paper"):
+  a longer history of heights (HEIGHTS_HISTORY) beside the poses of the last 3 and the
+  skin's acceleration (`encoding.EncoderConfig`); a predicted change of the heights, filled
+  holes and the prior heights fed back (`model.ModelConfig`); and, instead of Eq. (3), the
+  heights objectives of `losses` in three stages: the prior heights one step ahead of
+  histories corrupted by noise (`losses.history_noise`, HISTORY_NOISE); the prior heights
+  on the model's own 6-step rollouts without noise; then the decoder alone, the encoder
+  frozen, reading that prior back through the SDF (`losses.heights_loss`).
 * ``tutorial_pose``, ``tutorial_pose_dpose``: the pose-only baselines of Table 1, the same
   recipe, budget and data (their shipped files sit beside the tutorial model).
 * ``paper``: the paper's sizes, point counts, iterations and learning rates, on the
@@ -53,9 +45,12 @@ Command line: ``python -m minimal_autoavatar train --config tutorial [--device c
 
 from __future__ import annotations
 
+import ast
 import csv
 import dataclasses
 import hashlib
+import importlib
+import inspect
 import json
 import math
 import os
@@ -69,7 +64,6 @@ import torch
 from tqdm.auto import tqdm
 
 from data_synth.dataset import Dataset, Sequence
-from geometry3d import check_shape
 from minimal_autoavatar.decoder import DecoderConfig
 from minimal_autoavatar.encoding import EncoderConfig, missing_heights
 from minimal_autoavatar.losses import (
@@ -78,7 +72,10 @@ from minimal_autoavatar.losses import (
     TUTORIAL_STAGE1,
     TUTORIAL_STAGE2,
     SamplingConfig,
+    heights_loss,
+    history_noise,
     igr_losses,
+    prior_heights_loss,
     sample_points,
 )
 from minimal_autoavatar.model import AutoAvatar, ModelConfig, model_config
@@ -89,14 +86,12 @@ __all__ = [
     "TrainConfig",
     "CONFIGS",
     "get_config",
+    "FORWARD_MODULES",
     "code_version",
     "Frames",
     "target_frames",
     "LOSSES",
     "PARTS",
-    "HEIGHT_OFFSETS",
-    "prior_heights_loss",
-    "heights_loss",
     "training_step",
     "train",
     "save_checkpoint",
@@ -129,19 +124,10 @@ class StageConfig:
         paper's, alone); "prior", `prior_heights_loss` (L_hp, the prior heights against the
         scan's heights: no decoder evaluated, the cheapest); "sdf", `heights_loss` (L_hs,
         the SDF along the observer rays). The last two are not in the paper.
-    heights_weight: the weight of L_hp and L_hs in the total.
-    unroll: steps first predicted on the model's own detached heights, without a loss,
-        before the ``rollout`` steps that have one (the "pushforward" of Brandstetter et al.
-        2022): the trained steps then start from a history the model made itself, as in a
-        rollout, at the cost of a forward pass and a heights search per unrolled step and
-        no backward. Not in the paper; no effect on a pose-only model.
     frozen: the parts of the network this stage does not train (`PARTS`): ("encoder",)
         trains the decoder alone, to read back the prior heights that the encoder learnt in
         the stages before without changing them (the encoder's features still feed it).
         Not in the paper.
-    batch: frames per iteration (each its own `training_step`, the losses averaged before
-        one optimiser step): a less noisy gradient for the same number of steps, at about
-        ``batch`` times the cost. The paper's batch size is 1.
     history_noise: sigma, metres: the ground-truth history heights are corrupted by a
         random walk over its T frames, smooth over the body (`history_noise`), whose last
         frame has standard deviation sigma, before a step predicts from them (the noise
@@ -156,23 +142,13 @@ class StageConfig:
     sampling: SamplingConfig
     rollout: int = 1
     losses: tuple[str, ...] = ("igr",)
-    heights_weight: float = 1.0
-    unroll: int = 0
     history_noise: float = 0.0
-    batch: int = 1
     frozen: tuple[str, ...] = ()
 
     def __post_init__(self):
-        if (
-            self.iterations < 0
-            or self.rollout < 1
-            or self.unroll < 0
-            or self.batch < 1
-            or not self.lr > 0
-        ):
+        if self.iterations < 0 or self.rollout < 1 or not self.lr > 0:
             raise ValueError(
-                f"StageConfig needs iterations >= 0, rollout >= 1, unroll >= 0, batch >= 1 and "
-                f"lr > 0, got {self}."
+                f"StageConfig needs iterations >= 0, rollout >= 1 and lr > 0, got {self}."
             )
         if not 0 <= self.history_noise < 0.02:
             raise ValueError(
@@ -188,8 +164,6 @@ class StageConfig:
                 f"StageConfig.frozen must be a tuple of {PARTS} that leaves one part to train, "
                 f"got {self.frozen!r}."
             )
-        if not self.heights_weight > 0:
-            raise ValueError(f"StageConfig.heights_weight must be > 0, got {self.heights_weight}.")
 
 
 @dataclass(frozen=True)
@@ -230,10 +204,8 @@ class TrainConfig:
 
 
 _TINY_MODEL = ModelConfig(
-    encoder=EncoderConfig(
-        uv_resolution=32, unet_depth=2, unet_width=8, feature_channels=16, change_channel=True
-    ),
-    decoder=DecoderConfig(feature_channels=16, k=6, hidden=32, pos_freqs=2, template_prior=True),
+    encoder=EncoderConfig(uv_resolution=32, unet_depth=2, unet_width=8, feature_channels=16),
+    decoder=DecoderConfig(feature_channels=16, k=6, hidden=32, pos_freqs=2),
     predict_change=True,
     fill_holes=True,
 )
@@ -242,9 +214,9 @@ _HEIGHTS = ("prior", "sdf")
 # (`history_noise`), about the error the rollout adds to its history per step
 HISTORY_NOISE = 0.0015
 # frames of heights the tutorial model sees (the paper: T = 3). From frame to frame the heights
-# of a raw scan move about 3 mm (noise), the soft tissue 0.7 mm (measured on the tutorial data by
-# benchmarks/history_length.py): a linear predictor needs about 8 frames to tell where the
-# tissue is going, and more than 12 hardly help
+# of a raw scan move several times more by the scan's noise than by the soft tissue: a linear
+# predictor needs many frames to tell where the tissue is going, and more than 12 hardly help
+# (benchmarks/results/history_length.md)
 HEIGHTS_HISTORY = 12
 
 
@@ -264,6 +236,8 @@ def _tutorial(name: str, variant: str) -> TrainConfig:
         variant, "tutorial", predict_change=True, fill_holes=True, feed_back_prior=True,
         **(longer if variant == "Ours" else {}),
     )  # fmt: skip
+    # each stage's learning rate is one that stays stable (at 1e-3 the tanh of the predicted
+    # change saturated and never recovered)
     # the prior heights, one step from noisy histories: the change, and a pull back
     first = StageConfig(1500, 3e-4, TUTORIAL_STAGE1, losses=("prior",), history_noise=noise)
     if model.encoder.with_heights:
@@ -324,26 +298,51 @@ def get_config(name: str, **overrides) -> TrainConfig:
     return dataclasses.replace(CONFIGS[name], **overrides)
 
 
-_MODEL_FILES = ("uv", "unet", "encoding", "decoder", "observer", "model")
+# The modules whose code computes a model's forward pass (with the config and the weights,
+# what a checkpoint's numbers mean): the network, the observer-point search, the rotations
+# and the skinning of the template
+FORWARD_MODULES = (
+    "minimal_autoavatar.uv",
+    "minimal_autoavatar.unet",
+    "minimal_autoavatar.encoding",
+    "minimal_autoavatar.decoder",
+    "minimal_autoavatar.observer",
+    "minimal_autoavatar.model",
+    "geometry3d",
+    "data_synth.body",
+)
 
 
-def code_version() -> str:
-    """The package version and a hash of the source files that define the network (these
-    modules and the rotations of `geometry3d`): a checkpoint records it, and loading warns
-    when the code has changed since."""
-    from importlib.metadata import PackageNotFoundError, version
+def _computation(source: str) -> str:
+    """What a module's source computes, as text: its syntax tree without the docstrings and
+    the arguments of its ``raise`` statements (comments, layout and line numbers are not in
+    a syntax tree)."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef)) and body:
+            first = body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                if isinstance(first.value.value, str):
+                    node.body = body[1:] or [ast.Pass()]
+        if isinstance(node, ast.Raise) and isinstance(node.exc, ast.Call):
+            node.exc.args, node.exc.keywords = [], []
+    return ast.dump(tree)
 
-    try:
-        v = version("minimal-autoavatar")
-    except PackageNotFoundError:
-        v = "unknown"
-    import geometry3d
 
+def code_version(sources: dict[str, str] | None = None) -> str:
+    """A hash of what the modules of FORWARD_MODULES compute (`_computation`): a checkpoint
+    records it, and loading warns when it has changed since. A docstring, a comment or an
+    error message changes nothing; a change to a computation changes it.
+
+    sources: {module: source text}, default the installed FORWARD_MODULES (a test passes
+    edited ones)."""
+    if sources is None:
+        sources = {m: inspect.getsource(importlib.import_module(m)) for m in FORWARD_MODULES}
     h = hashlib.sha256()
-    here = Path(__file__).parent
-    for path in [here / f"{name}.py" for name in _MODEL_FILES] + [Path(geometry3d.__file__)]:
-        h.update(path.read_bytes())
-    return f"{v}+{h.hexdigest()[:12]}"
+    for name in sorted(sources):
+        h.update(f"{name}\n{_computation(sources[name])}\n".encode())
+    return h.hexdigest()[:12]
 
 
 # ---------------------------------------------------------------------------- data
@@ -392,93 +391,6 @@ class Frames:
         return self.scan_heights[motion]
 
 
-HEIGHT_OFFSETS = (-0.005, 0.0, 0.005)  # metres along each observer ray, for heights_loss
-
-
-def _found(target: torch.Tensor, h_min: float, h_max: float) -> torch.Tensor:
-    """(V,) bool: the target heights that were found on the scan (not h_min, not h_max)."""
-    return ~missing_heights(target, h_min) & (target < h_max - 1e-6)
-
-
-def _one_frame_target(pred, target: torch.Tensor) -> torch.Tensor:
-    check_shape("target", target, (pred.verts.shape[-2],), "Pass the (V,) heights of one frame.")
-    if target.dim() != 1:
-        raise ValueError(
-            f"target must be the (V,) heights of one frame, got {tuple(target.shape)}."
-        )
-    return target.to(pred.verts)
-
-
-def prior_heights_loss(pred, target: torch.Tensor, h_min: float, h_max: float) -> torch.Tensor:
-    """L_hp = mean |h_j - h*_j| of the prior heights over the vertices whose target was found.
-
-    pred: a one-frame `model.Prediction` with prior heights (``ModelConfig.predict_change``).
-    target: (V,) the heights measured on the frame's raw scan (`targets.scan_heights`),
-    metres; those at h_min (no crossing: holes, silhouettes) or h_max are left out.
-    Returns a scalar, metres. Trains the encoder's change dH directly; the decoder is not
-    evaluated, so an iteration costs the encoder alone. Not in the paper.
-    """
-    if pred.prior_heights is None:
-        raise ValueError(
-            "prior_heights_loss needs prior heights: build the model with predict_change=True, "
-            'or leave "prior" out of the stage\'s losses.'
-        )
-    target = _one_frame_target(pred, target)
-    return (pred.prior_heights - target).abs()[_found(target, h_min, h_max)].mean()
-
-
-def heights_loss(
-    pred, target: torch.Tensor, h_min: float, h_max: float, offsets=HEIGHT_OFFSETS
-) -> torch.Tensor:
-    """L_hs: along every observer ray, the SDF is the signed distance to the scan's crossing.
-
-    pred: a one-frame `model.Prediction` (verts, normals (V, 3)). target: (V,) as in
-    `prior_heights_loss`. offsets: s, metres.
-    Returns mean over the found targets j and the offsets s of |f(v_j + (h*_j + s) n_j) - s|,
-    a scalar in metres: zero when the observer-point search on the predicted SDF reads back
-    the scan's heights, with a unit slope across them. Not in the paper: it trains the model
-    on the very quantity that the autoregression feeds back, at about 3 V points, without
-    the second derivatives of the Eikonal term (several times cheaper than Eq. (3)).
-    """
-    target = _one_frame_target(pred, target)
-    valid = _found(target, h_min, h_max)
-    s = torch.as_tensor(offsets, dtype=target.dtype, device=target.device)
-    h = target[valid][:, None] + s  # (M, S)
-    q = pred.verts[valid][:, None, :] + h[..., None] * pred.normals[valid][:, None, :]
-    f = pred(q.reshape(-1, 3)).reshape(h.shape)
-    return (f - s).abs().mean()
-
-
-NOISE_SMOOTHING = 8  # neighbour-averaging sweeps that make `history_noise` smooth
-
-
-def history_noise(
-    H: torch.Tensor, faces: torch.Tensor, sigma: float, h_min: float, generator: torch.Generator
-) -> torch.Tensor:
-    """H plus a random walk over its frames, smooth over the body (training noise).
-
-    H: (T, M) history heights, metres. faces: (F, 3) the template's triangles. sigma: the
-    standard deviation of the noise on the last frame, metres. Each frame adds an
-    independent increment of std sigma / sqrt(T) to the walk, so the derivatives are noisy
-    too, not only the levels; each increment is white noise averaged NOISE_SMOOTHING times
-    over the mesh neighbours (a blob a few edges wide, like a drift of the read-back
-    heights, not a per-vertex speckle the encoder's UV grid would blur away) and rescaled.
-    The missing heights (h_min) stay missing. Returns (T, M).
-    """
-    T, M = H.shape
-    e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).to(H.device)
-    src, dst = torch.cat((e[:, 0], e[:, 1])), torch.cat((e[:, 1], e[:, 0]))
-    deg = torch.zeros(M, dtype=H.dtype, device=H.device).index_add_(
-        0, dst, torch.ones_like(dst, dtype=H.dtype)
-    )
-    x = torch.randn(T, M, generator=generator).to(H)
-    for _ in range(NOISE_SMOOTHING):
-        x = 0.5 * x + 0.5 * torch.zeros_like(x).index_add_(1, dst, x[:, src]) / deg.clamp_min(1)
-    x = x / x.std(dim=1, keepdim=True).clamp_min(1e-12) * (sigma / math.sqrt(T))
-    noisy = H + x.cumsum(dim=0)
-    return torch.where(missing_heights(H, h_min), H, noisy)
-
-
 def training_step(
     model: AutoAvatar,
     seq: Sequence,
@@ -487,14 +399,14 @@ def training_step(
     stage: StageConfig,
     generator: torch.Generator,
 ) -> dict[str, torch.Tensor]:
-    """The losses of one iteration: ``stage.rollout`` steps from target frame u of ``seq``
-    (after ``stage.unroll`` steps without a loss, from frame u on). scan_h: (N, V) the
-    sequence's heights on the raw scans (the history of the first step, and the targets).
+    """The losses of one iteration: ``stage.rollout`` steps from target frame u of ``seq``.
+    scan_h: (N, V) the sequence's heights on the raw scans (the history of the first step,
+    and the targets).
 
     Step s predicts frame u + s from heights that are ground truth for s = 0 and, for later
     steps, end with the model's own detached predictions; the loss terms are averaged over
     the steps. Returns the dict of `LOSS_NAMES` (a term the stage does not use is 0), with
-    ``total`` the weighted sum to backpropagate.
+    ``total`` the sum to backpropagate.
     """
     T = model.history
     device = model.knn_idx.device
@@ -502,13 +414,6 @@ def training_step(
     H = scan_h[u - T : u].to(device) if model.uses_heights else None
     if H is not None and stage.history_noise > 0:
         H = history_noise(H, model.faces, stage.history_noise, c.h_min, generator)
-    if H is not None:  # the pushforward: the history rolled on by the model itself
-        for a in range(u, u + stage.unroll):
-            with torch.no_grad():
-                q, t = seq.fit_quats[a - T : a + 1], seq.fit_trans[a - T : a + 1]
-                h = model.next_heights(model.predict(H, q, t))
-            H = torch.cat((H[1:], h[None]), dim=0)
-    u = u + stage.unroll
     per_step = []
     zero = torch.zeros((), device=device)
     for s in range(stage.rollout):
@@ -529,7 +434,7 @@ def training_step(
             terms["L_hp"] = prior_heights_loss(pred, target, c.h_min, c.h_max)
         if "sdf" in stage.losses:
             terms["L_hs"] = heights_loss(pred, target, c.h_min, c.h_max)
-        terms["total"] = terms["total"] + stage.heights_weight * (terms["L_hp"] + terms["L_hs"])
+        terms["total"] = terms["total"] + (terms["L_hp"] + terms["L_hs"])
         per_step.append(terms)
         if s + 1 < stage.rollout and H is not None:
             H = torch.cat((H[1:], model.next_heights(pred)[None]), dim=0)
@@ -692,6 +597,110 @@ def _extended_by(state: dict, config: TrainConfig) -> bool:
     return n < len(config.stages) and state["stage"] >= n and _same_config(state["config"], head)
 
 
+class _RunLog:
+    """A run's log.csv (one row per iteration) and heights.csv (`monitor_heights` every
+    ``checkpoint_every`` iterations), started afresh or, on resuming, with the rows up to
+    the checkpoint's (stage, iteration) kept (those after it are lost with the iterations
+    that wrote them)."""
+
+    def __init__(self, out: Path, keep_until: tuple[int, int] | None):
+        self.heights_path = out / "heights.csv"
+        log_path = out / "log.csv"
+        kept = {}
+        for path in (log_path, self.heights_path):
+            rows = read_log(path) if keep_until is not None else []
+            kept[path] = [r for r in rows if (int(r["stage"]), int(r["iteration"])) <= keep_until]
+        for path, fields in ((log_path, LOG_FIELDS), (self.heights_path, MONITOR_FIELDS)):
+            with path.open("w", newline="") as f:
+                writer = csv.DictWriter(f, fields)
+                writer.writeheader()
+                writer.writerows(kept[path])
+        self._file = log_path.open("a", newline="")
+        self._log = csv.DictWriter(self._file, LOG_FIELDS)
+
+    def __enter__(self) -> _RunLog:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._file.close()
+
+    def iteration(self, stage: int, iteration: int, values: dict, lr: float, dt: float) -> None:
+        row = {"stage": stage, "iteration": iteration, **values, "lr": lr, "seconds": f"{dt:.4f}"}
+        self._log.writerow(row)
+        self._file.flush()
+
+    def heights(self, stage: int, iteration: int, errors: dict[str, float]) -> None:
+        with self.heights_path.open("a", newline="") as f:
+            writer = csv.DictWriter(f, MONITOR_FIELDS)
+            for split, mm in errors.items():
+                writer.writerow(
+                    {"stage": stage, "iteration": iteration, "split": split,
+                     "heights_mm": f"{mm:.4f}"}
+                )  # fmt: skip
+
+
+def _resumable(ckpt_path: Path, config: TrainConfig, dataset: Dataset, device) -> dict | None:
+    """The checkpoint a run of ``config`` goes on from (None: there is none), after checking
+    that it belongs to ``config`` (or to ``config`` without its last stages) and its data."""
+    if not ckpt_path.exists():
+        return None
+    state = load_checkpoint(ckpt_path, map_location=device)
+    if _extended_by(state, config):
+        print(
+            f"{ckpt_path} finished the first {state['stage']} stages of '{config.name}', "
+            f"which now has {len(config.stages)}: training the new ones."
+        )
+    elif not _same_config(state["config"], config):
+        raise CheckpointError(
+            f"{ckpt_path} belongs to another configuration than '{config.name}' as it is "
+            "now; pass restart=True (--restart) to start over, or another out folder."
+        )
+    _check_dataset(state, dataset, ckpt_path)
+    return state
+
+
+def _checkpoint_state(config, dataset, model, optimizer, generator, stage, iteration, seconds):
+    """What a checkpoint holds (`load_checkpoint`, `load_model`): stage is the index of the
+    stage to run next, iteration the iterations of it done, seconds the training time."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "config": config.to_dict(),
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "generator": generator.get_state(),
+        "stage": stage,
+        "iteration": iteration,
+        "seconds": seconds,
+        "dataset": {"preset": dataset.preset, "manifest_hash": dataset.manifest_hash},
+        "template": {
+            "subject": config.subject,
+            "size": dataset.config.template_size,
+            "num_verts": model.template.num_verts,
+        },
+        "code_version": code_version(),
+        "metadata": {},
+    }
+
+
+def _begin_stage(model: AutoAvatar, optimizer, stage: StageConfig) -> None:
+    """The stage's learning rate, and its frozen parts out of the gradient (a part without
+    a gradient is left as it is by Adam)."""
+    for group in optimizer.param_groups:
+        group["lr"] = stage.lr
+    for part in PARTS:
+        getattr(model, part).requires_grad_(part not in stage.frozen)
+
+
+def _finite_values(terms: dict, stage: int, iteration: int) -> dict[str, float]:
+    values = {k: float(terms[k].detach()) for k in LOSS_NAMES}
+    if not math.isfinite(values["total"]):
+        raise FloatingPointError(
+            f"the loss became {values['total']} at stage {stage}, iteration {iteration}: "
+            "lower the learning rate of this stage."
+        )
+    return values
+
+
 def train(
     config: TrainConfig | str,
     out: str | Path | None = None,
@@ -712,28 +721,15 @@ def train(
     if isinstance(config, str):
         config = get_config(config)
     out = Path(out or Path("runs") / config.name)
-    ckpt_path, log_path = out / "checkpoint.pt", out / "log.csv"
+    ckpt_path = out / "checkpoint.pt"
     dataset = Dataset(config.dataset, root=dataset_root)
-    torch_device = torch.device(device)
-
     generator = _seed_everything(config.seed)
-    model = AutoAvatar(config.model, dataset.template(config.subject)).to(torch_device)
+    model = AutoAvatar(config.model, dataset.template(config.subject)).to(torch.device(device))
     frames = Frames(dataset, config.subject, model.history)
-    stage_index, done, elapsed = 0, 0, 0.0
     optimizer = torch.optim.Adam(model.parameters(), lr=config.stages[0].lr)
-    if ckpt_path.exists() and not restart:
-        state = load_checkpoint(ckpt_path, map_location=torch_device)
-        if _extended_by(state, config):
-            print(
-                f"{ckpt_path} finished the first {state['stage']} stages of '{config.name}', "
-                f"which now has {len(config.stages)}: training the new ones."
-            )
-        elif not _same_config(state["config"], config):
-            raise CheckpointError(
-                f"{ckpt_path} belongs to another configuration than '{config.name}' as it is "
-                "now; pass restart=True (--restart) to start over, or another out folder."
-            )
-        _check_dataset(state, dataset, ckpt_path)
+    state = None if restart else _resumable(ckpt_path, config, dataset, torch.device(device))
+    stage_index, done, elapsed = 0, 0, 0.0
+    if state is not None:
         if state["stage"] >= len(config.stages):
             print(
                 f"{ckpt_path} has finished all {len(config.stages)} stages of '{config.name}'; "
@@ -741,79 +737,29 @@ def train(
             )
             return ckpt_path
         model.load_state_dict(state["model"])
-        stage_index, done, elapsed = state["stage"], state["iteration"], state["seconds"]
-        optimizer = torch.optim.Adam(model.parameters(), lr=config.stages[stage_index].lr)
         if state.get("optimizer"):
             optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
-        rows = [
-            r
-            for r in read_log(log_path)
-            if (int(r["stage"]), int(r["iteration"])) <= (stage_index + 1, done)
-        ]
-    else:
-        rows = []
+        stage_index, done, elapsed = state["stage"], state["iteration"], state["seconds"]
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(config.to_dict(), indent=1) + "\n")
-    with log_path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, LOG_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-    heights_path = out / "heights.csv"
-    kept = [
-        r
-        for r in (read_log(heights_path) if rows else [])
-        if (int(r["stage"]), int(r["iteration"])) <= (stage_index + 1, done)
-    ]
-    with heights_path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, MONITOR_FIELDS)
-        writer.writeheader()
-        writer.writerows(kept)
-
-    def monitor(stage_i: int, iteration: int) -> None:
-        errors = monitor_heights(model, dataset, config.subject)
-        with heights_path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, MONITOR_FIELDS)
-            for split, mm in errors.items():
-                writer.writerow(
-                    {"stage": stage_i, "iteration": iteration, "split": split,
-                     "heights_mm": f"{mm:.4f}"}
-                )  # fmt: skip
 
     def checkpoint(stage_i: int, iteration: int) -> None:
         save_checkpoint(
             ckpt_path,
-            {
-                "format": CHECKPOINT_FORMAT,
-                "config": config.to_dict(),
-                "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "generator": generator.get_state(),
-                "stage": stage_i,
-                "iteration": iteration,
-                "seconds": elapsed,
-                "dataset": {"preset": dataset.preset, "manifest_hash": dataset.manifest_hash},
-                "template": {
-                    "subject": config.subject,
-                    "size": dataset.config.template_size,
-                    "num_verts": model.template.num_verts,
-                },
-                "code_version": code_version(),
-                "metadata": {},
-            },
+            _checkpoint_state(
+                config, dataset, model, optimizer, generator, stage_i, iteration, elapsed
+            ),
         )
 
     model.train()
     budget = math.inf if stop_after is None else stop_after
-    with log_path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, LOG_FIELDS)
+    keep = None if state is None else (stage_index + 1, done)
+    with _RunLog(out, keep) as log:
         while stage_index < len(config.stages):
             stage = config.stages[stage_index]
-            pairs = frames.pairs(stage.unroll + stage.rollout)
-            for group in optimizer.param_groups:
-                group["lr"] = stage.lr
-            for part in PARTS:  # a frozen part gets no gradient, so Adam leaves it as it is
-                getattr(model, part).requires_grad_(part not in stage.frozen)
+            pairs = frames.pairs(stage.rollout)
+            _begin_stage(model, optimizer, stage)
             bar = tqdm(
                 total=stage.iterations,
                 initial=done,
@@ -828,40 +774,25 @@ def train(
                     checkpoint(stage_index, done)
                     return ckpt_path
                 t0 = time.perf_counter()
-                steps = []
-                for _ in range(stage.batch):
-                    motion, u = pairs[int(torch.randint(len(pairs), (1,), generator=generator))]
-                    seq, scan_h = frames.sequence(motion), frames.heights(motion)
-                    steps.append(training_step(model, seq, scan_h, u, stage, generator))
-                terms = {k: sum(d[k] for d in steps) / len(steps) for k in steps[0]}
+                motion, u = pairs[int(torch.randint(len(pairs), (1,), generator=generator))]
+                terms = training_step(
+                    model, frames.sequence(motion), frames.heights(motion), u, stage, generator
+                )
                 optimizer.zero_grad(set_to_none=True)
                 terms["total"].backward()
                 optimizer.step()
-                done += 1
-                budget -= 1
+                done, budget = done + 1, budget - 1
                 dt = time.perf_counter() - t0
                 elapsed += dt
-                values = {k: float(terms[k].detach()) for k in LOSS_NAMES}
-                if not math.isfinite(values["total"]):
-                    raise FloatingPointError(
-                        f"the loss became {values['total']} at stage {stage_index + 1}, "
-                        f"iteration {done}: lower the learning rate of this stage."
-                    )
-                writer.writerow(
-                    {
-                        "stage": stage_index + 1,
-                        "iteration": done,
-                        **values,
-                        "lr": stage.lr,
-                        "seconds": f"{dt:.4f}",
-                    }
-                )
-                f.flush()
+                values = _finite_values(terms, stage_index + 1, done)
+                log.iteration(stage_index + 1, done, values, stage.lr, dt)
                 shown = [k for k in LOSS_NAMES[:-1] if values[k]]  # the terms this stage uses
                 bar.set_postfix({k: f"{values[k]:.4f}" for k in shown})
                 bar.update(1)
                 if done % config.checkpoint_every == 0:
-                    monitor(stage_index + 1, done)
+                    log.heights(
+                        stage_index + 1, done, monitor_heights(model, dataset, config.subject)
+                    )
                     checkpoint(stage_index, done)
             bar.close()
             stage_index, done = stage_index + 1, 0

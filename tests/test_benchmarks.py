@@ -30,7 +30,10 @@ _spec.loader.exec_module(bench)
 
 
 def _script(name: str):
-    """benchmarks/<name>.py, imported as a module."""
+    """benchmarks/<name>.py, imported as a module (as it runs: its folder on the path, for
+    the scripts that import `results`)."""
+    if str(ROOT / "benchmarks") not in sys.path:
+        sys.path.append(str(ROOT / "benchmarks"))
     spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

@@ -16,7 +16,7 @@ from data_synth import dataset as D
 from data_synth.__main__ import main as data_cli
 from minimal_autoavatar import pretrained
 from minimal_autoavatar import train as TR
-from minimal_autoavatar.__main__ import main as cli
+from minimal_autoavatar.cli import main as cli
 
 DATA = "python -m data_synth: error: "
 METHOD = "python -m minimal_autoavatar: error: "

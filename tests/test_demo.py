@@ -6,7 +6,7 @@ from __future__ import annotations
 import imageio.v2 as imageio
 import trimesh
 
-from minimal_autoavatar.__main__ import main
+from minimal_autoavatar.cli import main
 
 
 def test_demo_runs_every_stage(tmp_path, monkeypatch, capsys):

@@ -272,7 +272,10 @@ def test_bad_inputs_give_clear_errors():
     with pytest.raises(ValueError, match=r"H must be \(\.\.\., T, M\) = \(3, 5\)"):
         vertex_inputs(quat_identity(4, J), torch.zeros(4, 3), torch.ones(5, J) / J, W,
                       torch.zeros(4, 5))  # fmt: skip
-    with pytest.raises(ValueError, match=r"pose_history must lie in \[1, T\] = \[1, 3\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"pose_history must be None \(all T frames, the paper\) or lie in \[1, T\] = \[1, 3",
+    ):
         vertex_inputs(quat_identity(4, J), torch.zeros(4, 3), torch.ones(5, J) / J, W,
                       pose_history=4)  # fmt: skip
     with pytest.raises(ValueError, match="at least 3 frames"):

@@ -11,6 +11,7 @@ import torch
 from data_synth.body import pose_template
 from minimal_autoavatar.encoding import fill_missing_heights, missing_heights
 from minimal_autoavatar.evaluate import (
+    Evaluation,
     Reference,
     dynamics_stats,
     evaluate,
@@ -116,6 +117,38 @@ def test_evaluate_puts_every_predictor_side_by_side(tiny, model, tmp_path):
     assert math.isnan(h_only.steps[0]["scan_mm"]) and math.isfinite(h_only.steps[0]["oracle_mm"])
     with pytest.raises(ValueError, match="distinct names"):
         evaluate(refs + refs[:1], tiny, "B")
+
+
+def test_tables_pivot_the_steps_and_bold_the_closest_to_the_scan():
+    """`Evaluation.tables`: per split a row per predictor and a column per rollout length,
+    "scan (true surface)" mm, the lowest scan distance of each column in bold, then the noise
+    floor and the rollouts of each column, then the dynamics table."""
+
+    def row(p, split, k, scan, oracle, n=4):
+        return dict(predictor=p, split=split, k=k, n=n, scan_mm=scan, floor_mm=1.3 + k / 100,
+                    oracle_mm=oracle, heights_mm=0.0)  # fmt: skip
+
+    e = Evaluation(
+        steps=[row("Hold", "interpolation", 1, 2.13, 2.55),
+               row("Hold", "interpolation", 8, 4.87, 6.14),
+               row("Ours", "interpolation", 1, 1.82, 2.47),
+               row("Ours", "interpolation", 8, 5.01, 4.49),
+               row("Ours", "extrapolation", 1, 1.81, 1.50)],
+        dynamics=[dict(predictor="Ours", split="interpolation", n=4, corr=0.61, wobble_mm=0.17,
+                       flips=0.17)],
+    )  # fmt: skip
+    text = e.tables()
+    interp, extrap, dynamics = text.split("\n\n", 2)
+    assert interp.splitlines() == [
+        "| interpolation | 1 step | 8 steps |",
+        "| --- | --- | --- |",
+        "| Hold | 2.13 (2.55) | **4.87 (6.14)** |",
+        "| Ours | **1.82 (2.47)** | 5.01 (4.49) |",
+        "| noise floor | 1.31 | 1.38 |",
+        "| rollouts | 4 | 4 |",
+    ]
+    assert extrap.splitlines()[2] == "| Ours | **1.81 (1.50)** |"
+    assert "| Ours | interpolation | 4 | 0.61 | 0.17 | 17 % |" in dynamics
 
 
 def test_scan_distance_of_a_mesh_helper_is_exact_on_a_plane():

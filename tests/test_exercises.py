@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import geometry3d as geometry
-import minimal_autoavatar.exercises as ex
+import minimal_autoavatar.course.exercises as ex
 
 
 def _quat_mul_swapped(a, b):  # b * a: the rotations applied in the wrong order

@@ -105,7 +105,10 @@ def test_skin_acceleration_is_the_posed_templates(template):
     assert x[:, -2:].abs().max() > 0.05  # the random poses do push the skin
     with pytest.raises(ValueError, match="needs at least 3 poses"):
         encoder_config("Ours", history=3, pose_history=1, with_skin_acceleration=True)
-    with pytest.raises(ValueError, match=r"pose_history must be None or in \[1, history = 3\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"pose_history must be None \(all T frames, the paper\) or lie in \[1, T\] = \[1, 3",
+    ):
         encoder_config("Ours", pose_history=4)
 
 

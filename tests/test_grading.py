@@ -12,8 +12,9 @@ from pathlib import Path
 import nbformat
 import pytest
 
-from minimal_autoavatar import course, grading
-from minimal_autoavatar.exercises import CHECKS, POINTS
+from minimal_autoavatar.course import cli, editions, grading
+from minimal_autoavatar.course import notebooks as nbtools
+from minimal_autoavatar.course.exercises import CHECKS, POINTS
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
@@ -27,7 +28,7 @@ def test_every_exercise_has_points_and_every_point_an_exercise():
     found = {
         e.id: path.name
         for path in NOTEBOOKS
-        for e in course.find_exercises(nbformat.read(path, as_version=4), str(path))
+        for e in nbtools.find_exercises(nbformat.read(path, as_version=4), str(path))
     }
     assert set(POINTS) == set(found), (
         f"exercises without points: {sorted(set(found) - set(POINTS))}; "
@@ -59,28 +60,28 @@ def test_percent_format_round_trip_and_jupytext_header():
         nbformat.v4.new_code_cell("import torch\n\n\ndef f(x):\n    return x  # %% not a marker"),
         nbformat.v4.new_code_cell("f(1)"),
     ]
-    text = course.write_percent(nb)
-    back = course.read_percent(text)
+    text = nbtools.write_percent(nb)
+    back = nbtools.read_percent(text)
     assert [(c.cell_type, c.source) for c in back.cells] == [
         (c.cell_type, c.source) for c in nb.cells
     ]
     header = "# ---\n# jupyter:\n#   kernelspec:\n#     name: python3\n# ---\n\n"
-    with_header = course.read_percent(header + "# %% tags=['x']\nx = 1\n\n# %% [md]\n# hi\n")
+    with_header = nbtools.read_percent(header + "# %% tags=['x']\nx = 1\n\n# %% [md]\n# hi\n")
     assert [(c.cell_type, c.source) for c in with_header.cells] == [
         ("code", "x = 1"),
         ("markdown", "hi"),
     ]
     with pytest.raises(ValueError, match="no '# %%' cell markers"):
-        course.read_percent("x = 1\n")
+        nbtools.read_percent("x = 1\n")
 
 
 def test_unreadable_files_are_named(tmp_path):
     bad = tmp_path / "01_x.ipynb"
     bad.write_text('{"cells": [')
     with pytest.raises(ValueError, match="not a readable notebook"):
-        course.read_notebook(bad)
+        nbtools.read_notebook(bad)
     with pytest.raises(ValueError, match="hand in an .ipynb"):
-        course.read_notebook(tmp_path / "notes.txt")
+        nbtools.read_notebook(tmp_path / "notes.txt")
 
 
 def test_the_notebook_is_found_from_its_name_or_its_markers(tmp_path):
@@ -111,7 +112,7 @@ def test_submissions_are_found_per_learner(tmp_path):
 
 
 def test_grade_refuses_an_empty_class_and_bad_arguments(tmp_path, capsys):
-    assert course.main(["grade", str(tmp_path), "--out", str(tmp_path / "g")]) == 2
+    assert cli.main(["grade", str(tmp_path), "--out", str(tmp_path / "g")]) == 2
     assert "no submissions" in capsys.readouterr().err
     (tmp_path / "ann.ipynb").write_text("{}")
     with pytest.raises(ValueError, match="timeout"):
@@ -177,7 +178,7 @@ def _solution_lines() -> list[str]:
     lines = []
     for path in NOTEBOOKS:
         nb = nbformat.read(path, as_version=4)
-        for e in course.find_exercises(nb, str(path)):
+        for e in nbtools.find_exercises(nb, str(path)):
             for fn in ast.parse(nb.cells[e.cell].source).body:
                 for stmt in fn.body[1:]:
                     lines += [ln.strip() for ln in ast.unparse(stmt).splitlines()]
@@ -185,20 +186,21 @@ def _solution_lines() -> list[str]:
 
 
 def test_editions_hold_what_a_class_needs_and_learners_get_no_solution(tmp_path):
-    learner_zip, instructor_zip = course.build_editions(tmp_path)
+    learner_zip, instructor_zip = editions.build_editions(tmp_path)
     solutions = _solution_lines()
     assert len(solutions) > 20
     with zipfile.ZipFile(learner_zip) as z:
         names = z.namelist()
         top = "minimal-autoavatar-learner/"
         kit = ["README.md", "environment.yml", "pyproject.toml", "Makefile", "binder/postBuild",
-               "minimal_autoavatar/exercises/__init__.py", "notebooks/GLOSSARY.md"]  # fmt: skip
+               "minimal_autoavatar/course/exercises/__init__.py",
+               "notebooks/GLOSSARY.md"]  # fmt: skip
         for must in kit + [f"notebooks/{p.name}" for p in NOTEBOOKS]:
             assert top + must in names, must
         assert top + "notebooks/INSTRUCTORS.md" not in names
         readme = z.read(top + "README.md").decode()
         assert "conda env create -f environment.yml" in readme
-        assert f"jupyter lab notebooks/{course.FIRST_NOTEBOOK}" in readme
+        assert f"jupyter lab notebooks/{editions.FIRST_NOTEBOOK}" in readme
         # the package holds the reference functions the checks compare with; everything
         # else handed to learners (notebooks, guides, README) holds no solution line
         for name in names:
@@ -226,7 +228,7 @@ def test_instructor_guide_lists_every_notebook_and_exercise_with_its_points():
     guide = (ROOT / "notebooks" / "INSTRUCTORS.md").read_text()
     for path in NOTEBOOKS:
         assert f"\n## {path.name[:2]} " in guide, f"INSTRUCTORS.md has no section for {path.name}"
-        for e in course.find_exercises(nbformat.read(path, as_version=4), str(path)):
+        for e in nbtools.find_exercises(nbformat.read(path, as_version=4), str(path)):
             points = POINTS[e.id]
             entry = f"- {e.id} `{e.functions[0]}`, {points} point{'s' if points > 1 else ''}."
             assert entry in guide, f"INSTRUCTORS.md: add '{entry}'"
@@ -245,7 +247,7 @@ def test_a_kernel_that_does_not_start_fails_that_learner_only(tmp_path, monkeypa
         calls.append(args)
         raise RuntimeError("no such kernel: python3")
 
-    monkeypatch.setattr(course, "run_notebook", no_kernel)
+    monkeypatch.setattr(nbtools, "run_notebook", no_kernel)
     reports = grading.grade([tmp_path / "class"], tmp_path / "g", progress=lambda s: None)
     assert len(calls) == 2 and [r.learner for r in reports] == ["ann", "bob"]
     for r in reports:

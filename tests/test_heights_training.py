@@ -9,9 +9,9 @@ import torch
 from data_synth.body import build_template, pose_template
 from data_synth.motions import make_motion
 from minimal_autoavatar.encoding import fill_missing_heights, missing_heights
+from minimal_autoavatar.losses import heights_loss
 from minimal_autoavatar.model import AutoAvatar, ModelConfig, model_config
 from minimal_autoavatar.observer import H_MIN
-from minimal_autoavatar.train import heights_loss
 
 
 @pytest.fixture(scope="module")
@@ -90,12 +90,14 @@ def test_zero_network_with_predict_change_is_hold():
     assert float(on.abs().median()) < 2e-3
 
 
-def test_predict_change_needs_its_parts():
-    cfg = model_config("Ours", "tutorial", predict_change=True)
-    with pytest.raises(ValueError, match="predict_change"):
-        ModelConfig(encoder=cfg.encoder, decoder=cfg.decoder, predict_change=False)
-    with pytest.raises(ValueError, match="predict_change"):
-        ModelConfig(
-            encoder=model_config("Ours", "tutorial").encoder, decoder=cfg.decoder,
-            predict_change=True,
-        )  # fmt: skip
+def test_predict_change_is_one_switch():
+    """predict_change alone gives the encoder its change channel and the decoder its template
+    prior; the same model with the prior asked for too is the same config and network."""
+    on = model_config("Ours", "tutorial", predict_change=True, uv_resolution=32, unet_depth=2)
+    off = model_config("Ours", "tutorial", uv_resolution=32, unet_depth=2)
+    assert on.decoder.template_prior and not off.decoder.template_prior
+    assert on == ModelConfig(encoder=off.encoder, decoder=off.decoder, predict_change=True)
+    assert ModelConfig.from_dict(on.to_dict()) == on
+    tpl = build_template("B", "tiny")
+    c_on, c_off = (AutoAvatar(c, tpl).encoder.out_channels for c in (on, off))
+    assert c_on == c_off + 1 == on.encoder.feature_channels + 1

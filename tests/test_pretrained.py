@@ -78,7 +78,7 @@ def side_by_side(tutorial, shipped):
 @pytest.mark.parametrize("k", [1, 2, 4])
 def test_full_model_beats_hold(side_by_side, split, k):
     """After 1, 2 and 4 steps the full model's heights are closer to the scan's than Hold's
-    (the README's table, from `python -m minimal_autoavatar evaluate`, is on meshes)."""
+    (Table 1 in benchmarks/results/evaluate.md, from `make evaluate`, is on meshes)."""
     ours, hold = (side_by_side.value(p, split, k, "heights_mm") for p in ("Ours", "Hold"))
     assert ours < hold, (split, k, ours, hold)
 
@@ -112,8 +112,8 @@ def _correlations(side_by_side) -> dict:
 def test_full_model_follows_the_soft_tissue_better_than_pose_alone(side_by_side):
     """Over 8-step rollouts, on the soft regions, the frame-to-frame changes of the full
     model's heights correlate with those of the true soft-tissue offsets at least 0.2 better
-    than those of either pose-only model, on both splits (README: 0.61 and 0.89 against
-    -0.03 to 0.05)."""
+    than those of either pose-only model, on both splits (the dynamics table of
+    benchmarks/results/evaluate.md)."""
     corr = _correlations(side_by_side)
     for split in ("interpolation", "extrapolation"):
         pose = max(corr["Pose", split], corr["Pose+dPose", split])
@@ -121,8 +121,8 @@ def test_full_model_follows_the_soft_tissue_better_than_pose_alone(side_by_side)
 
 
 def test_full_model_correlates_with_the_soft_tissue(side_by_side):
-    """That correlation is at least 0.5 on both splits (issue 11; README: 0.61 and 0.89, the
-    true surface's own heights 0.68 and 0.98)."""
+    """That correlation is at least 0.5 on both splits (issue 11; the dynamics table of
+    benchmarks/results/evaluate.md has the measured ones, and the true surface's)."""
     corr = _correlations(side_by_side)
     for split in ("interpolation", "extrapolation"):
         assert corr["Ours", split] >= 0.5, (split, corr)

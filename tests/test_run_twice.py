@@ -17,8 +17,9 @@ import pytest
 import torch
 
 from data_synth.__main__ import main as data_cli
-from minimal_autoavatar import course, pretrained
-from minimal_autoavatar.__main__ import main as cli
+from minimal_autoavatar import pretrained
+from minimal_autoavatar.cli import main as cli
+from minimal_autoavatar.course.cli import main as course_cli
 
 FIXTURE = Path(__file__).parent / "fixtures" / "exercise_fixture.ipynb"
 
@@ -124,13 +125,13 @@ def test_train_twice_declines_in_one_line_and_touches_nothing(root, run_dir, cap
 def test_a_finished_run_from_before_a_new_config_field_still_declines(
     root, run_dir, tmp_path, capsys
 ):
-    """A field added to StageConfig since (here ``unroll``), at its default, is the same
+    """A field added to StageConfig since (here ``history_noise``), at its default, is the same
     config: the run is not refused as another one (which would force a retraining)."""
     shutil.copytree(run_dir, tmp_path / "run")
     path = tmp_path / "run" / "checkpoint.pt"
     state = torch.load(path, weights_only=True)
     for stage in state["config"]["stages"]:
-        del stage["unroll"]
+        del stage["history_noise"]
     torch.save(state, path)
     before = _files(tmp_path / "run")
     capsys.readouterr()
@@ -224,13 +225,13 @@ def test_evaluate_twice_writes_the_same_tables(tmp_path, capsys):
 
 def test_course_commands_twice(tmp_path, capsys):
     out = tmp_path / "learner"
-    assert course.main(["build-learner", "--out", str(out), str(FIXTURE)]) == 0
+    assert course_cli(["build-learner", "--out", str(out), str(FIXTURE)]) == 0
     first = _files(out)
-    assert course.main(["build-learner", "--out", str(out), str(FIXTURE)]) == 0
+    assert course_cli(["build-learner", "--out", str(out), str(FIXTURE)]) == 0
     assert _bytes(_files(out)) == _bytes(first)  # the same bytes (no random cell id)
     assert capsys.readouterr().out == f"wrote {out / FIXTURE.name}\n" * 2
 
-    first, second = _twice(lambda: course.main(["check-learner", str(out)]), capsys)
+    first, second = _twice(lambda: course_cli(["check-learner", str(out)]), capsys)
     assert first == second == "learner notebooks: 1 run, 0 problems\n"
 
     nb = nbformat.read(FIXTURE, as_version=4)
@@ -238,9 +239,9 @@ def test_course_commands_twice(tmp_path, capsys):
     nb.cells[-1].execution_count = 3
     src = tmp_path / "fx.ipynb"
     nbformat.write(nb, src)
-    assert course.main(["strip", str(src)]) == 0
+    assert course_cli(["strip", str(src)]) == 0
     assert capsys.readouterr().out == f"stripped {src}\n"
     stripped = src.read_bytes()
-    assert course.main(["strip", str(src)]) == 0  # nothing left to strip: says nothing
+    assert course_cli(["strip", str(src)]) == 0  # nothing left to strip: says nothing
     assert capsys.readouterr().out == "" and src.read_bytes() == stripped
     shutil.rmtree(out)

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from data_synth.dataset import Dataset
+from minimal_autoavatar import losses as LS
 from minimal_autoavatar import train as TR
 from minimal_autoavatar.model import AutoAvatar
 from minimal_autoavatar.targets import scan_heights
@@ -189,30 +190,6 @@ def test_mismatches_are_refused_with_a_message(run, tiny, tmp_path, monkeypatch)
         TR.load_checkpoint(tmp_path / "junk.pt")
 
 
-def test_unrolled_steps_feed_the_trained_step_the_models_own_history(tiny, monkeypatch):
-    """StageConfig(unroll=3): three steps without a loss, then the trained step, whose whole
-    history is the model's own detached heights (the pushforward)."""
-    cfg = TR.get_config("tiny")
-    torch.manual_seed(0)
-    model = AutoAvatar(cfg.model, tiny.template("B"))
-    seq = tiny.sequence("B", "jumping_jacks")
-    fed, own = _spy(model, monkeypatch)
-    stage = dataclasses.replace(cfg.stages[1], rollout=1, unroll=3)
-    u = 10
-    scan_h = scan_heights(tiny, "B", "jumping_jacks")
-    terms = TR.training_step(model, seq, scan_h, u, stage, torch.Generator().manual_seed(0))
-    assert len(fed) == 4 and len(own) == 3
-    assert [g for _, g in fed] == [False, False, False, True]  # no graph for unrolled steps
-    torch.testing.assert_close(fed[0][0], scan_h[u - 3 : u])
-    torch.testing.assert_close(fed[3][0], torch.stack(own))  # all three rows its own
-    assert terms["total"].requires_grad
-    assert len(TR.Frames(tiny, "B", 3).pairs(stage.unroll + stage.rollout)) < len(
-        TR.Frames(tiny, "B", 3).pairs(1)
-    )
-    with pytest.raises(ValueError, match="StageConfig"):
-        dataclasses.replace(stage, unroll=-1)
-
-
 def test_history_noise_is_a_smooth_random_walk_that_keeps_holes(tiny):
     tpl = tiny.template("B")
     h_min = -0.02
@@ -220,7 +197,7 @@ def test_history_noise_is_a_smooth_random_walk_that_keeps_holes(tiny):
     assert (H <= h_min + 1e-6).any()  # the scan's holes
     sigma = 0.002
     noises = torch.stack([
-        TR.history_noise(H, tpl.faces, sigma, h_min, torch.Generator().manual_seed(s)) - H
+        LS.history_noise(H, tpl.faces, sigma, h_min, torch.Generator().manual_seed(s)) - H
         for s in range(40)
     ])  # fmt: skip
     missing = H <= h_min + 1e-6
@@ -238,8 +215,8 @@ def test_history_noise_is_a_smooth_random_walk_that_keeps_holes(tiny):
     assert float(torch.corrcoef(torch.stack((a, b)))[0, 1]) > 0.8
     g1, g2 = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
     assert torch.equal(
-        TR.history_noise(H, tpl.faces, sigma, h_min, g1),
-        TR.history_noise(H, tpl.faces, sigma, h_min, g2),
+        LS.history_noise(H, tpl.faces, sigma, h_min, g1),
+        LS.history_noise(H, tpl.faces, sigma, h_min, g2),
     )
 
 
@@ -295,28 +272,6 @@ def test_a_stage_with_a_frozen_encoder_trains_the_decoder_alone(tmp_path):
             dataclasses.replace(cfg.stages[0], frozen=bad)
 
 
-def test_a_batch_stage_averages_the_losses_of_several_frames(tiny, monkeypatch, tmp_path):
-    """StageConfig(batch=3): three frames drawn and stepped per iteration, one optimiser step,
-    the logged loss their mean."""
-    calls, real = [], TR.training_step
-
-    def spy(model, seq, scan_h, u, stage, generator):
-        terms = real(model, seq, scan_h, u, stage, generator)
-        calls.append(float(terms["total"].detach()))
-        return terms
-
-    monkeypatch.setattr(TR, "training_step", spy)
-    cfg = TR.get_config("tiny")
-    one = dataclasses.replace(cfg, stages=(dataclasses.replace(cfg.stages[1], batch=3),))
-    TR.train(one, out=tmp_path, progress=False)
-    assert len(calls) == 3 * one.stages[0].iterations
-    with (tmp_path / "log.csv").open() as f:
-        logged = [float(r["total"]) for r in csv.DictReader(f)]
-    assert logged == pytest.approx([sum(calls[i : i + 3]) / 3 for i in (0, 3)], rel=1e-5)
-    with pytest.raises(ValueError, match="batch >= 1"):
-        dataclasses.replace(cfg.stages[0], batch=0)
-
-
 def test_pose_only_configs_keep_the_recipe_before_the_own_rollouts():
     """The pose-only baselines have no state to roll out: the same data and first stage as
     the tutorial model, then encoder and decoder trained together (no frozen part, no
@@ -327,3 +282,43 @@ def test_pose_only_configs_keep_the_recipe_before_the_own_rollouts():
     assert all(not s.frozen and s.rollout <= 2 for s in pose.stages)
     assert any(s.frozen for s in tut.stages) and max(s.rollout for s in tut.stages) == 6
     assert not pose.model.encoder.with_heights and tut.model.encoder.with_heights
+
+
+def _forward_sources() -> dict[str, str]:
+    import importlib
+    import inspect
+
+    return {m: inspect.getsource(importlib.import_module(m)) for m in TR.FORWARD_MODULES}
+
+
+def test_code_version_follows_the_computation_not_the_prose():
+    """A docstring, a comment, a line break or an error message leave the version of the
+    network code as it is; a changed constant, operator or argument changes it."""
+    sources = _forward_sources()
+    v = TR.code_version(sources)
+    assert v == TR.code_version() and len(v) == 12
+    enc = sources["minimal_autoavatar.encoding"]
+    prose = (
+        enc.replace('"""Switches and sizes', '"""The switches and the sizes', 1)
+        .replace("# ------------------------------------------------------------ the encoder",
+                 "# the encoder (a comment reworded)\n# ---", 1)
+        .replace(") must be divisible by \"", ") must divide by \"", 1)
+        .replace("acc = verts[..., 2:, :, :] - 2.0 * verts[..., 1:-1, :, :] "
+                 "+ verts[..., :-2, :, :]",
+                 "acc = (\n        verts[..., 2:, :, :]\n        - 2.0 * verts[..., 1:-1, :, :]\n"
+                 "        + verts[..., :-2, :, :]\n    )", 1)
+    )  # fmt: skip
+    assert prose.count('"""The switches and the sizes') == 1 and "(a comment reworded)" in prose
+    assert ") must divide by " in prose and "acc = (\n" in prose
+    assert TR.code_version({**sources, "minimal_autoavatar.encoding": prose}) == v
+    for old, new in [
+        ("- 2.0 * verts[..., 1:-1, :, :]", "- 2.5 * verts[..., 1:-1, :, :]"),  # a constant
+        ("(acc * normals[..., 1:-1, :, :]).sum(-1)", "(acc * normals[..., 1:-1, :, :]).mean(-1)"),
+        ("return g_transform(along).movedim(-2, -1)", "return along.movedim(-2, -1)"),
+    ]:
+        assert enc.count(old) == 1, old
+        changed = {**sources, "minimal_autoavatar.encoding": enc.replace(old, new)}
+        assert TR.code_version(changed) != v, new
+    # the skinning of the template is part of the forward pass too
+    body = sources["data_synth.body"]
+    assert TR.code_version({**sources, "data_synth.body": body + "\nX = 1\n"}) != v

@@ -6,7 +6,8 @@ from functools import cache
 
 import torch
 
-from ..rollout import rollout_step
+from minimal_autoavatar.rollout import rollout_step
+
 from ._harness import Case, run_cases
 
 __all__ = ["check_rollout_step", "check_target_frames"]
@@ -17,10 +18,9 @@ def _model(history: int):
     """A small AutoAvatar with fixed random weights whose SDF crosses the height range: the
     decoder starts from the posed template and its head adds a few millimetres."""
     from data_synth.body import build_template
-
-    from ..decoder import DecoderConfig
-    from ..encoding import EncoderConfig
-    from ..model import AutoAvatar, ModelConfig
+    from minimal_autoavatar.decoder import DecoderConfig
+    from minimal_autoavatar.encoding import EncoderConfig
+    from minimal_autoavatar.model import AutoAvatar, ModelConfig
 
     config = ModelConfig(
         encoder=EncoderConfig(
@@ -91,7 +91,7 @@ def _clips(*spans):
 
 def check_target_frames(func) -> None:
     """Exercise 5.2: the frames that can start a training iteration."""
-    from ..train import target_frames
+    from minimal_autoavatar.train import target_frames
 
     cases = [
         Case("one clip of 10 frames, T = 3, teacher forcing", (_clips(("jump", 0, 10)), 3, 1)),

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import torch
 
-from ..observer import bracket_first_crossing, height_samples, points_along_normals, secant_step
+from minimal_autoavatar.observer import (
+    bracket_first_crossing,
+    height_samples,
+    points_along_normals,
+    secant_step,
+)
+
 from ._harness import Case, run_cases
 
 __all__ = ["check_secant_step", "check_bracket_first_crossing"]

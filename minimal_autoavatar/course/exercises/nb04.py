@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from ..losses import eikonal_loss, offsurface_loss
+from minimal_autoavatar.losses import eikonal_loss, offsurface_loss
+
 from ._harness import Case, run_cases
 
 __all__ = ["check_eikonal_loss", "check_offsurface_loss"]

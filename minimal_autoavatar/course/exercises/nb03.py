@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from ..decoder import neighbour_features, weighted_pooling
+from minimal_autoavatar.decoder import neighbour_features, weighted_pooling
+
 from ._harness import Case, run_cases
 
 __all__ = ["check_neighbour_features", "check_weighted_pooling"]

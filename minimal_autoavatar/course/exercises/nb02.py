@@ -5,9 +5,9 @@ from __future__ import annotations
 import torch
 
 from geometry3d import quat_from_axis_angle
+from minimal_autoavatar.encoding import G_ALPHA, G_BETA, g_transform, pose_derivatives
+from minimal_autoavatar.uv import barycentric
 
-from ..encoding import G_ALPHA, G_BETA, g_transform, pose_derivatives
-from ..uv import barycentric
 from ._harness import Case, run_cases
 
 __all__ = ["check_pose_derivative", "check_g_transform", "check_splat_face"]

@@ -1,4 +1,4 @@
-"""Course tooling: learner notebooks generated from the solution notebooks.
+"""Solution notebooks, learner notebooks and running them.
 
 The notebooks in ``notebooks/`` are the solutions. An exercise is a code cell whose
 first line is a marker comment::
@@ -10,49 +10,24 @@ first line is a marker comment::
 
 and the code cell right after it is its check, e.g. ``check_quat_mul(quat_mul)``.
 An exercise cell holds only comments and function definitions, so that nothing of
-the solution survives in the learner's copy.
-
-Commands (``python -m minimal_autoavatar.course ...``):
-
-``build-learner --out DIR [NOTEBOOK ...]``
-    write learner notebooks in which every exercise function keeps its signature and
-    docstring and raises ``NotImplementedError("Exercise 0.1: ...")``;
-``check-learner DIR``
-    execute learner notebooks; fail unless the only errors are the
-    ``NotImplementedError`` of the stubs, raised in the exercises' check cells, and
-    every check cell raises one;
-``strip [NOTEBOOK ...]``
-    remove outputs and execution counts, as every committed notebook must be;
-``editions --out DIR``
-    write one zip per edition to hand out, ``minimal-autoavatar-learner.zip`` (stubs) and
-    ``minimal-autoavatar-instructor.zip`` (solutions, the instructor guide), each a folder
-    with the notebooks, the package, the environment files and a README for the class;
-``grade PATH ... --out DIR``
-    run learners' completed notebooks headless and grade every exercise
-    (:mod:`minimal_autoavatar.grading`).
-
-Notebooks are read as ``.ipynb`` or as jupytext's percent-format ``.py``
-(:func:`read_percent`).
+the solution survives in the learner's copy (`learner_notebook`). Notebooks are read as
+``.ipynb`` or as jupytext's percent-format ``.py`` (`read_notebook`, `read_percent`) and run
+headless in a fresh kernel by `run_notebook`.
 """
 
 from __future__ import annotations
 
-import argparse
 import ast
 import math
 import re
-import sys
 import time
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import nbformat
 
-from . import settings
-
 MARKER = re.compile(r"^#\s*EXERCISE\s+(?P<id>\d+\.\d+)\s*:\s*(?P<title>.+?)\s*$")
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 NOTEBOOKS = REPO / "notebooks"
 
 
@@ -401,193 +376,3 @@ def run_notebook(
         if o.output_type == "error"
     ]
     return NotebookRun(status, stopped, seconds, final_outputs, errors)
-
-
-# --- editions to hand out -------------------------------------------------------------
-
-EDITIONS = ("learner", "instructor")
-FIRST_NOTEBOOK = "00_the_jiggling_body_dataset.ipynb"
-# what a class needs beside the notebooks: the packages, method, world and geometry (the checks
-# compare with the package's reference functions), the environment and the start command
-_KIT_FILES = ("pyproject.toml", "environment.yml", "Makefile", "binder/environment.yml",
-              "binder/postBuild")  # fmt: skip
-_KIT_TREES = ("minimal_autoavatar", "data_synth", "geometry3d")
-_GUIDES = {"learner": ("GLOSSARY.md",), "instructor": ("GLOSSARY.md", "INSTRUCTORS.md")}
-
-CLASS_README = """# minimal-autoavatar: {title}
-
-AutoAvatar (Bai et al., ECCV 2022) rebuilt from scratch on a procedural jiggling body, one
-notebook per stage of the method, on a laptop CPU: no download, no GPU.
-
-{what}
-
-## Start
-
-With conda (the kernel is the environment's own Python, `python3`):
-
-```bash
-conda env create -f environment.yml
-conda activate minimal-autoavatar
-python -m data_synth build --preset tutorial --if-needed   # once, about 2 minutes
-jupyter lab notebooks/{first}
-```
-
-Without conda, with Python 3.11+ and `make`: `make lab` (a `.venv/` in this folder, the
-dataset, then JupyterLab at the first notebook).
-
-Each notebook runs top to bottom in a fresh kernel; `{fast}=1` before `jupyter lab`
-shrinks every size (seconds to a few minutes a notebook). `notebooks/GLOSSARY.md` names every
-symbol of the paper and the code that computes it.
-"""
-
-_EDITION_TEXT = {
-    "learner": (
-        "learner edition",
-        "Every exercise raises `NotImplementedError` until you write it; the cell after it "
-        "checks your answer and names the case it gets wrong. Hand in the notebooks as they "
-        "are (`.ipynb`, or jupytext percent `.py`), run top to bottom.",
-    ),
-    "instructor": (
-        "instructor edition",
-        "The notebooks with their solutions. `notebooks/INSTRUCTORS.md` is the guide: goals, "
-        "times, points and the mistakes each check rejects. Grade a class with\n"
-        "`python -m minimal_autoavatar.course grade SUBMISSIONS/ --out grades/`; hand out "
-        "`minimal-autoavatar-learner.zip`.",
-    ),
-}
-
-
-def _kit_members(root: Path) -> list[Path]:
-    members = [root / f for f in _KIT_FILES if (root / f).exists()]
-    for tree in _KIT_TREES:
-        members += sorted(
-            p
-            for p in (root / tree).rglob("*")
-            if p.is_file() and "__pycache__" not in p.parts and p.suffix != ".pyc"
-        )
-    return members
-
-
-def build_editions(out: Path, notebooks: list[Path] | None = None, root: Path = REPO) -> list[Path]:
-    """Write ``minimal-autoavatar-<edition>.zip`` for each edition into ``out``: a folder of
-    that name with the notebooks (stubbed for learners, solutions for instructors, without
-    outputs), the guides, the package, the environment files and a README with the command
-    that starts the class. Returns the zips' paths."""
-    notebooks = notebooks or sorted((root / "notebooks").glob("*.ipynb"))
-    out.mkdir(parents=True, exist_ok=True)
-    kit = _kit_members(root)
-    missing = [g for e in EDITIONS for g in _GUIDES[e] if not (root / "notebooks" / g).is_file()]
-    if missing:
-        raise FileNotFoundError(f"notebooks/{missing[0]} is missing; the editions include it.")
-    written = []
-    for edition in EDITIONS:
-        name = f"minimal-autoavatar-{edition}"
-        target = out / f"{name}.zip"
-        tmp = target.with_suffix(".zip.part")
-        title, what = _EDITION_TEXT[edition]
-        readme = CLASS_README.format(
-            title=title, what=what, first=FIRST_NOTEBOOK, fast=settings.FAST_ENV
-        )
-        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
-            z.writestr(f"{name}/README.md", readme)
-            for path in kit:
-                z.write(path, f"{name}/{path.relative_to(root).as_posix()}")
-            for guide in _GUIDES[edition]:
-                z.write(root / "notebooks" / guide, f"{name}/notebooks/{guide}")
-            for path in notebooks:
-                nb = nbformat.read(path, as_version=4)
-                if edition == "learner":
-                    nb = learner_notebook(nb, str(path))
-                else:
-                    strip_notebook(nb)
-                z.writestr(f"{name}/notebooks/{path.name}", nbformat.writes(nb))
-        tmp.replace(target)
-        written.append(target)
-    return written
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m minimal_autoavatar.course")
-    sub = parser.add_subparsers(dest="command", required=True)
-    b = sub.add_parser("build-learner", help="write learner notebooks with stubbed exercises")
-    b.add_argument("--out", type=Path, required=True, help="output folder")
-    b.add_argument("notebooks", nargs="*", type=Path, help="default: every notebook")
-    c = sub.add_parser("check-learner", help="execute learner notebooks and vet their errors")
-    c.add_argument("folder", type=Path)
-    s = sub.add_parser("strip", help="remove outputs and execution counts")
-    s.add_argument("notebooks", nargs="*", type=Path, help="default: every notebook")
-    e = sub.add_parser("editions", help="write a zip per edition (learner, instructor)")
-    e.add_argument("--out", type=Path, default=Path("dist"), help="output folder (dist/)")
-    g = sub.add_parser("grade", help="run and grade learners' completed notebooks")
-    g.add_argument(
-        "paths",
-        nargs="+",
-        type=Path,
-        help="folders with one subfolder or one notebook per learner, or notebooks",
-    )
-    g.add_argument("--out", type=Path, default=Path("grades"), help="reports (grades/)")
-    g.add_argument("--timeout", type=float, default=900, help="seconds per notebook (900)")
-    g.add_argument(
-        "--check-timeout",
-        type=float,
-        default=120,
-        help="seconds for all the checks of a notebook, after it ran (120)",
-    )
-    g.add_argument(
-        "--notebooks",
-        nargs="+",
-        metavar="NN",
-        help="the notebooks assigned (default: those handed in)",
-    )
-    g.add_argument("--normal", action="store_true",
-                   help="normal mode (default: fast; the checks are the same)")  # fmt: skip
-    args = parser.parse_args(argv)
-
-    if args.command == "editions":
-        for p in build_editions(args.out):
-            print(f"wrote {p} ({p.stat().st_size / 2**20:.1f} MiB)")
-        return 0
-    if args.command == "grade":
-        from . import grading
-
-        try:
-            grading.grade(
-                args.paths,
-                args.out,
-                timeout=args.timeout,
-                check_timeout=args.check_timeout,
-                fast=not args.normal,
-                notebooks=args.notebooks,
-            )
-        except ValueError as err:
-            print(err, file=sys.stderr)
-            return 2
-        print(f"reports in {args.out}/class.md, {args.out}/class.csv and {args.out}/learners/")
-        return 0
-
-    if args.command == "build-learner":
-        notebooks = args.notebooks or sorted(NOTEBOOKS.glob("*.ipynb"))
-        for p in build_learner(args.out, notebooks):
-            print(f"wrote {p}")
-        return 0
-    if args.command == "check-learner":
-        paths = sorted(args.folder.glob("*.ipynb"))
-        if not paths:
-            print(f"no notebooks in {args.folder}; run build-learner first", file=sys.stderr)
-            return 2
-        problems = check_learner(paths)
-        for p in problems:
-            print(p, file=sys.stderr)
-        print(f"learner notebooks: {len(paths)} run, {len(problems)} problems")
-        return 1 if problems else 0
-    notebooks = args.notebooks or sorted(NOTEBOOKS.glob("*.ipynb"))
-    for path in notebooks:
-        nb = nbformat.read(path, as_version=4)
-        if strip_notebook(nb):
-            nbformat.write(nb, path)
-            print(f"stripped {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

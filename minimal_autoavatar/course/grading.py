@@ -9,9 +9,9 @@ with one subfolder or one notebook file per learner (``.ipynb`` or jupytext perc
 2. runs the notebook top to bottom in a fresh kernel started in that copy, errors and all,
    within a time limit (the kernel is interrupted when it runs out, and killed at the end);
 3. then, in the same kernel, calls the check of every exercise of that notebook (the
-   ``check_*`` functions of :mod:`minimal_autoavatar.exercises`, the call the solution
+   ``check_*`` functions of :mod:`minimal_autoavatar.course.exercises`, the call the solution
    notebook's check cell makes) on the learner's functions, and records passed or failed,
-   the check's message and the points of :data:`minimal_autoavatar.exercises.POINTS`.
+   the check's message and the points of :data:`minimal_autoavatar.course.exercises.POINTS`.
 
 What the notebook is, is read from its file name (``01_...``) or else from its exercise
 markers; the exercises and their checks come from the solution notebooks, so a learner who
@@ -44,7 +44,8 @@ from pathlib import Path
 
 import nbformat
 
-from . import course, settings
+from .. import settings
+from . import notebooks as nbtools
 from .exercises import POINTS
 
 SUFFIXES = (".ipynb", ".py")
@@ -113,16 +114,16 @@ def check_call(source: str, where: str) -> tuple[str, tuple[str, ...]]:
 def assigned_exercises(notebooks: list[Path] | None = None) -> dict[str, list[Assigned]]:
     """The exercises of every solution notebook, by notebook number ("00", "01", ...)."""
     out = {}
-    for path in notebooks or sorted(course.NOTEBOOKS.glob("*.ipynb")):
+    for path in notebooks or sorted(nbtools.NOTEBOOKS.glob("*.ipynb")):
         nb = nbformat.read(path, as_version=4)
         number = _NUMBER.match(path.name)[1].zfill(2)
         found = []
-        for e in course.find_exercises(nb, str(path)):
+        for e in nbtools.find_exercises(nb, str(path)):
             check, args = check_call(nb.cells[e.check_cell].source, f"{path.name}, {e.id}")
             if e.id not in POINTS:
                 raise ValueError(
                     f"Exercise {e.id} ({path.name}) has no points: add it to POINTS in "
-                    "minimal_autoavatar/exercises/__init__.py."
+                    "minimal_autoavatar/course/exercises/__init__.py."
                 )
             found.append(Assigned(number, e.id, e.title, check, args, POINTS[e.id]))
         out[number] = found
@@ -177,7 +178,7 @@ def notebook_number(path: Path, nb: nbformat.NotebookNode | None, known) -> str 
     numbers = set()
     for cell in nb.cells:
         first = str(cell.get("source", "")).lstrip().split("\n", 1)[0]
-        marker = course.MARKER.match(first)
+        marker = nbtools.MARKER.match(first)
         if cell.get("cell_type") == "code" and marker:
             numbers.add(marker["id"].split(".")[0].zfill(2))
     numbers &= set(known)
@@ -187,7 +188,7 @@ def notebook_number(path: Path, nb: nbformat.NotebookNode | None, known) -> str 
 GRADE_CELL = """
 def _grade_exercises(spec, nonce):
     import contextlib, io, json, time
-    import minimal_autoavatar.exercises as checks
+    import minimal_autoavatar.course.exercises as checks
     results = []
     for ex_id, check, args in spec:
         out, start = io.StringIO(), time.perf_counter()
@@ -277,7 +278,7 @@ def grade_learner(
             rel = path.relative_to(base) if base.is_dir() else Path(path.name)
             copy = work / rel
             try:
-                nb = course.read_notebook(copy)
+                nb = nbtools.read_notebook(copy)
                 problem = None
             except (ValueError, OSError, UnicodeDecodeError) as err:
                 nb, problem = None, str(err).replace(str(copy), str(rel))
@@ -295,7 +296,7 @@ def grade_learner(
             nonce = f"GRADE-{secrets.token_hex(8)}:"
             spec = [(a.id, a.check, a.args) for a in assigned[number]]
             try:
-                run = course.run_notebook(
+                run = nbtools.run_notebook(
                     nb,
                     copy.parent,
                     timeout,
@@ -398,7 +399,7 @@ def grade(
 
 def _try_read(path: Path):
     try:
-        return course.read_notebook(path)
+        return nbtools.read_notebook(path)
     except (ValueError, OSError, UnicodeDecodeError):
         return None
 
