@@ -52,7 +52,8 @@ def machine() -> str:
     except OSError:
         pass
     threads = torch.get_num_threads()
-    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} threads"
+    plural = "s" if threads != 1 else ""
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} thread{plural}"
 
 
 def write(name: str, table: str, command: str, wall: float, cpu: float) -> Path:

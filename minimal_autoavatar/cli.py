@@ -9,7 +9,8 @@ train           python -m minimal_autoavatar train --config tutorial [--device c
 rollout         python -m minimal_autoavatar rollout [--checkpoint FILE] --motion one_leg_loose
 export-model    python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
 evaluate        python -m minimal_autoavatar evaluate: the shipped models beside Template and
-                Hold, 1 to 30 rollout steps, both splits (Markdown and CSV in outputs/evaluate)
+                Hold, 1 to 30 rollout steps, both splits, both metrics of Table 1 (Markdown, CSV
+                and a plot in outputs/evaluate; rollouts cached in outputs/evaluate/cache)
 
 Every command takes --data-root DIR (or --root DIR, or $AUTOAVATAR_DATA): where the datasets
 live. A mistake (an unknown motion, a missing checkpoint, a checkpoint of other data or of
@@ -156,6 +157,7 @@ def demo(out: Path, data_root: Path | None = None) -> int:
             steps=(1, 2),
             every=10,
             resolution=64,
+            max_rollouts=3,
         )
         print("      (a model trained for seconds: the numbers only show the pipeline runs)")
         print("      " + e.markdown().replace("\n", "\n      "))
@@ -177,6 +179,7 @@ def evaluate_command(
     max_rollouts: int | None,
     data_root: Path | None = None,
     steps: list[int] | None = None,
+    cache: Path | None = None,
 ) -> int:
     from data_synth.dataset import Dataset
 
@@ -196,9 +199,14 @@ def evaluate_command(
     print(
         f"evaluating {', '.join(SHIPPED_NAMES)}, Template and Hold, meshes at {resolution}^3"
         + (f", at most {max_rollouts} rollouts per split (fast mode)" if fast else "")
+        + (f"; rollouts already evaluated are read from {cache}" if cache else "")
     )
-    result = evaluate_shipped(ds, steps, resolution, max_rollouts, progress=True)
+    result = evaluate_shipped(ds, steps, resolution, max_rollouts, progress=True, cache=cache)
     print(result.tables())
+    print(
+        "seconds (wall / CPU): "
+        + ", ".join(f"{s} {w:.0f} / {c:.0f}" for s, (w, c) in result.seconds.items())
+    )
     paths = result.write(out)
     print(f"wrote {', '.join(str(p) for p in paths)} in {time.perf_counter() - t0:.0f} s")
     return 0
@@ -348,8 +356,14 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         nargs="+",
         default=None,
-        help="rollout lengths (default: 1 2 4 8 30; in fast mode 1 2 4 8)",
+        help="rollout lengths (default: 1 2 4 8 16 30; in fast mode 1 2 4 8)",
     )
+    v.add_argument(
+        "--cache", type=Path, default=None,
+        help="where each model's rollouts are kept, so that a second run evaluates only what "
+        "changed (default: OUT/cache)",
+    )  # fmt: skip
+    v.add_argument("--no-cache", action="store_true", help="evaluate everything again")
     for p in (d, h, t, r, e, v):
         p.add_argument(
             "--data-root", "--root", dest="data_root", type=Path, default=None,
@@ -396,7 +410,8 @@ def _run(args) -> int:
             args.device, args.data_root,
         )  # fmt: skip
     if args.command == "evaluate":
+        cache = None if args.no_cache else args.cache or args.out / "cache"
         return evaluate_command(
-            args.out, args.resolution, args.max_rollouts, args.data_root, args.steps
+            args.out, args.resolution, args.max_rollouts, args.data_root, args.steps, cache
         )
     return export_command(args.checkpoint, args.out, args.data_root, args.force)

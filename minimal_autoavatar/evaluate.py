@@ -19,7 +19,12 @@ Per step k the metrics are
   ``floor_mm``, the same distance to the *true* surface (the noise floor of the scan);
 * ``oracle_mm``: mean |h - h_true| over the body (head, hands and feet left out), h_true the
   heights of the fitted template on the *true* surface: an error no real dataset can give;
-* ``heights_mm``: mean |h - h_scan| on the same vertices where the scan's heights were found.
+* ``heights_mm``: mean |h - h_scan| on the same vertices where the scan's heights were found;
+* from k = 2 on, the paper's volume change (`metrics.volume_change_error`, the change from
+  step k - 1 to step k): ``volume_scan`` against the raw scan (the paper's reference),
+  ``volume_true`` against the true surface, and ``volume_floor``, the true surface's own
+  error against the scan (the floor of ``volume_scan``). Inside a learned model's surface is
+  where its SDF is negative; inside Template's and Hold's, inside their closed meshes.
 
 and per rollout, over its first 8 steps (`dynamics_stats`, on the vertices whose heights are
 found in all 8 frames): ``corr``, on the soft regions, the correlation of the frame-to-frame
@@ -28,14 +33,27 @@ the median over the body's vertices of the mean |second difference| of the heigh
 ``flips``, the fraction of consecutive changes that flip sign (median over the vertices).
 The same three for the true surface's heights are the reference.
 
+`Evaluation.tables` lays the results out as the paper's Table 1 (a) and (b), with the
+paper's DFaust numbers beside ours (`DFAUST`); `Evaluation.plot` draws each metric against
+the rollout length. With ``cache``, `evaluate` keeps every predictor's record of every
+rollout on disk, keyed by what determines it (`predictor_key`, `evaluation_version`), so a
+second run evaluates only the models that changed and an interrupted run resumes.
+
 Command line: ``python -m minimal_autoavatar evaluate`` (the shipped models; ``--out`` for
-the Markdown and CSV tables; fast mode: fewer rollouts, coarser meshes).
+the Markdown and CSV tables and the plot; fast mode: fewer rollouts, coarser meshes).
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
+import importlib
+import inspect
+import json
 import math
+import os
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,9 +63,14 @@ import torch
 from data_synth.body import pose_template
 from minimal_autoavatar.encoding import fill_missing_heights, missing_heights
 from minimal_autoavatar.metrics import (
+    cube_offsets,
+    inside_closed_mesh,
     rollout_starts,
     scan_points_near_body,
     scan_to_mesh_distance,
+    volume_change_error,
+    volume_descriptor,
+    winding_numbers,
 )
 from minimal_autoavatar.model import FROZEN_PARTS, AutoAvatar
 from minimal_autoavatar.observer import signed_heights_from_mesh
@@ -64,11 +87,15 @@ __all__ = [
     "dynamics_stats",
     "gap_decomposition",
     "static_history_effect",
+    "DFAUST",
     "Evaluation",
+    "STAGES",
+    "evaluation_version",
+    "predictor_key",
     "evaluate",
 ]
 
-STEPS = (1, 2, 4, 8, 30)  # rollout lengths reported (the paper's Table 1 uses 1 .. 30)
+STEPS = (1, 2, 4, 8, 16, 30)  # rollout lengths reported (the paper's Table 1)
 DYNAMICS_STEPS = 8  # the rollout length over which the dynamics statistics are taken
 
 
@@ -90,60 +117,6 @@ def predictor_name(predictor) -> str:
     if isinstance(predictor, Reference):
         return predictor.kind.capitalize()
     return predictor.config.variant
-
-
-def rollout_predictor(
-    predictor,
-    seq,
-    scan_h: torch.Tensor,
-    start: int,
-    n_steps: int,
-    resolution: int | None,
-    mesh_steps=(),
-) -> tuple[torch.Tensor, dict[int, tuple[np.ndarray, np.ndarray]]]:
-    """Frames start .. start + n_steps - 1 of ``seq`` predicted from the ground-truth heights
-    of the frames before ``start`` alone.
-
-    scan_h: (N, V) the sequence's heights on the raw scans (`targets.scan_heights`).
-
-    predictor: a `Reference` or an `AutoAvatar` (pose-only models predict every frame from
-    its poses; the full model rolls out on its own heights, features of FROZEN_PARTS frozen).
-    mesh_steps: the steps k (1-based) whose mesh to return, at ``resolution``.
-    Returns (heights (n_steps, V), {k: (verts, faces)}).
-    """
-    q, t = seq.fit_quats, seq.fit_trans
-    heights, meshes = [], {}
-    if isinstance(predictor, Reference):
-        tpl = predictor.template
-        if predictor.kind == "hold":
-            h = fill_missing_heights(scan_h[start - 1], tpl.faces)
-        else:
-            h = torch.zeros(tpl.num_verts)
-        for k in range(1, n_steps + 1):
-            heights.append(h)
-            if k in mesh_steps:
-                v, n = pose_template(tpl, q[start + k - 1], t[start + k - 1])
-                meshes[k] = ((v + h[:, None] * n).numpy(), tpl.faces.numpy())
-        return torch.stack(heights), meshes
-    model: AutoAvatar = predictor
-    if model.uses_heights:  # the autoregression: the model's own heights after the first step
-
-        def keep(frame, pred, _h):
-            if frame - start + 1 in mesh_steps:
-                meshes[frame - start + 1] = predicted_mesh(pred, resolution)
-
-        T = model.history
-        result = rollout(model, q, t, start, n_steps, scan_h[start - T : start], callback=keep)
-        return result.heights, meshes
-    T = model.history
-    with torch.no_grad():
-        for k in range(1, n_steps + 1):
-            a = start + k - 1
-            pred = model.predict(None, q[a - T : a + 1], t[a - T : a + 1])
-            heights.append(model.heights_from_prediction(pred).cpu())
-            if k in mesh_steps:
-                meshes[k] = predicted_mesh(pred, resolution)
-    return torch.stack(heights), meshes
 
 
 def true_heights(dataset, subject: str, motion: str, frames) -> torch.Tensor:
@@ -289,14 +262,76 @@ def _nanmean(values) -> float:
     return float(np.mean(finite)) if finite else math.nan
 
 
+# The paper's Table 1 on DFaust, for the columns beside ours (Sec. 4.1): the mean
+# scan-to-prediction distance in mm after 1, 2, 4, 8, 16 and 30 rollout steps, and the mean
+# squared error of the volume change after 2 .. 30. Another dataset, other bodies, scans
+# and fits: their absolute values are not comparable with ours, their order and trend are.
+DFAUST = {
+    "scan_mm": {
+        "interpolation": {
+            "SNARF": (7.428, 7.372, 7.337, 7.476, 7.530, 7.656),
+            "Pose": (4.218, 4.202, 4.075, 4.240, 4.409, 4.426),
+            "PoseTCN": (4.068, 4.118, 4.086, 4.228, 4.405, 4.411),
+            "Pose+dPose": (3.852, 3.841, 3.764, 3.972, 4.164, 4.156),
+            "G-embed": (2.932, 3.006, 3.131, 3.462, 3.756, 3.793),
+            "L-embed": (1.784, 2.138, 2.863, 4.250, 5.448, 5.916),
+            "Ours": (1.569, 1.914, 2.587, 3.627, 4.736, 5.255),
+        },
+        "extrapolation": {
+            "SNARF": (7.264, 7.287, 7.321, 7.387, 7.308, 7.251),
+            "Pose": (4.303, 4.306, 4.308, 4.299, 4.385, 4.398),
+            "PoseTCN": (4.090, 4.091, 4.105, 4.119, 4.233, 4.257),
+            "Pose+dPose": (3.984, 3.991, 4.017, 4.063, 4.162, 4.190),
+            "G-embed": (2.884, 2.926, 3.043, 3.258, 3.577, 3.787),
+            "L-embed": (1.329, 1.539, 2.079, 3.326, 4.578, 5.192),
+            "Ours": (1.150, 1.361, 1.834, 2.689, 3.789, 4.526),
+        },
+    },
+    "volume_scan": {
+        "interpolation": {
+            "SNARF": (math.nan, 0.01582, 0.01552, 0.01610, 0.01658, 0.01682),
+            "Pose": (math.nan, 0.01355, 0.01305, 0.01341, 0.01367, 0.01387),
+            "PoseTCN": (math.nan, 0.01364, 0.01323, 0.01350, 0.01399, 0.01416),
+            "Pose+dPose": (math.nan, 0.01288, 0.01247, 0.01273, 0.01311, 0.01321),
+            "G-embed": (math.nan, 0.01179, 0.01168, 0.01199, 0.01248, 0.01265),
+            "L-embed": (math.nan, 0.01003, 0.01180, 0.01466, 0.01716, 0.01844),
+            "Ours": (math.nan, 0.00902, 0.01053, 0.01258, 0.01456, 0.01565),
+        },
+        "extrapolation": {
+            "SNARF": (math.nan, 0.01178, 0.01194, 0.01251, 0.01228, 0.01206),
+            "Pose": (math.nan, 0.01027, 0.01039, 0.01074, 0.01052, 0.01039),
+            "PoseTCN": (math.nan, 0.01020, 0.01038, 0.01064, 0.01040, 0.01029),
+            "Pose+dPose": (math.nan, 0.00992, 0.01014, 0.01048, 0.01029, 0.01013),
+            "G-embed": (math.nan, 0.00936, 0.00959, 0.00995, 0.00996, 0.00998),
+            "L-embed": (math.nan, 0.00648, 0.00821, 0.01100, 0.01308, 0.01402),
+            "Ours": (math.nan, 0.00567, 0.00715, 0.00915, 0.01039, 0.01107),
+        },
+    },
+}
+DFAUST_STEPS = (1, 2, 4, 8, 16, 30)
+# metric -> (its table's title, the oracle metric shown in parentheses, the value's format,
+# the axis label of `Evaluation.plot`)
+_TABLES = {
+    "scan_mm": ("(a) mean scan-to-prediction distance, mm (heights vs true surface)",
+                "oracle_mm", "{:.2f}", "scan to prediction (mm)"),
+    "volume_scan": ("(b) mean squared error of the volume change against the scan "
+                    "(against the true surface)", "volume_true", "{:.5f}",
+                    "MSE of the volume change vs scan"),
+}  # fmt: skip
+_FLOORS = {"scan_mm": "floor_mm", "volume_scan": "volume_floor"}
+
+
 @dataclass
 class Evaluation:
     """The tables of `evaluate`: ``steps`` rows (predictor, split, k, n, scan_mm, floor_mm,
-    oracle_mm, heights_mm) and ``dynamics`` rows (predictor, split, n, corr, wobble_mm,
-    flips), the true surface's dynamics under the predictor name "true surface"."""
+    oracle_mm, heights_mm, volume_scan, volume_true, volume_floor) and ``dynamics`` rows
+    (predictor, split, n, corr, wobble_mm, flips), the true surface's dynamics under the
+    predictor name "true surface"; ``seconds``: {stage: (wall, CPU)} seconds spent, the
+    cached rollouts costing nothing (`STAGES`)."""
 
     steps: list[dict] = field(default_factory=list)
     dynamics: list[dict] = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
 
     def value(self, predictor: str, split: str, k: int, metric: str = "scan_mm") -> float:
         for r in self.steps:
@@ -307,13 +342,19 @@ class Evaluation:
     def markdown(self) -> str:
         lines = [
             "| predictor | split | steps | rollouts | scan to prediction (mm) | noise floor (mm) "
-            "| heights vs true surface (mm) | heights vs scan (mm) |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+            "| heights vs true surface (mm) | heights vs scan (mm) | volume change vs scan "
+            "| vs true surface | true surface vs scan |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         for r in self.steps:
+            vol = " | ".join(
+                _fmt("{:.5f}", r.get(m, math.nan))
+                for m in ("volume_scan", "volume_true", "volume_floor")
+            )
             lines.append(
-                f"| {r['predictor']} | {r['split']} | {r['k']} | {r['n']} | {r['scan_mm']:.2f} "
-                f"| {r['floor_mm']:.2f} | {r['oracle_mm']:.2f} | {r['heights_mm']:.2f} |"
+                f"| {r['predictor']} | {r['split']} | {r['k']} | {r['n']} | "
+                f"{_fmt('{:.2f}', r['scan_mm'])} | {_fmt('{:.2f}', r['floor_mm'])} | "
+                f"{r['oracle_mm']:.2f} | {r['heights_mm']:.2f} | {vol} |"
             )
         lines += [
             "",
@@ -326,65 +367,463 @@ class Evaluation:
             "| --- | --- | --- | --- | --- | --- |",
         ]
         for r in self.dynamics:
-            corr = "-" if math.isnan(r["corr"]) else f"{r['corr']:.2f}"
             lines.append(
-                f"| {r['predictor']} | {r['split']} | {r['n']} | {corr} | {r['wobble_mm']:.2f} "
-                f"| {100 * r['flips']:.0f} % |"
+                f"| {r['predictor']} | {r['split']} | {r['n']} | {_fmt('{:.2f}', r['corr'])} "
+                f"| {r['wobble_mm']:.2f} | {100 * r['flips']:.0f} % |"
             )
         return "\n".join(lines) + "\n"
 
     def tables(self) -> str:
-        """The report's Markdown: per split, one row per predictor and one column per
-        rollout length, "scan to prediction (heights vs true surface)" in mm, the lowest
-        scan distance of a column in bold, then the noise floor (the true surface's scan
-        distance) and the rollouts averaged; then the dynamics table of `markdown`."""
+        """The report's Markdown, laid out as the paper's Table 1: for (a) the scan distance
+        and (b) the volume change, per split one row per predictor and one column per
+        rollout length, "against the scan (against the true surface)", the lowest of a
+        column against the scan in bold, then the paper's DFaust numbers of the predictors
+        it has (`DFAUST`), the noise floor (the true surface against the scan) and the
+        rollouts averaged; then the dynamics table of `markdown`."""
         out = []
-        for split in dict.fromkeys(r["split"] for r in self.steps):
-            rows = [r for r in self.steps if r["split"] == split]
-            names = list(dict.fromkeys(r["predictor"] for r in rows))
-            ks = sorted({r["k"] for r in rows})
-            cell = {(r["predictor"], r["k"]): r for r in rows}
-            best = {
-                k: min((cell[n, k]["scan_mm"] for n in names if (n, k) in cell), default=None)
-                for k in ks
-            }
-            out += [
-                f"| {split} | " + " | ".join(f"{k} step{'s' * (k > 1)}" for k in ks) + " |",
-                "| --- |" + " --- |" * len(ks),
-            ]
-            for n in names:
-                cells = []
-                for k in ks:
-                    r = cell.get((n, k))
-                    text = "-" if r is None else f"{r['scan_mm']:.2f} ({r['oracle_mm']:.2f})"
-                    cells.append(
-                        f"**{text}**" if r is not None and r["scan_mm"] == best[k] else text
-                    )
-                out.append(f"| {n} | " + " | ".join(cells) + " |")
-            first = names[0]
-            out.append("| noise floor | " + " | ".join(
-                f"{cell[first, k]['floor_mm']:.2f}" for k in ks) + " |")  # fmt: skip
-            out.append("| rollouts | " + " | ".join(str(cell[first, k]["n"]) for k in ks) + " |")
-            out.append("")
+        for metric, (title, oracle, form, _) in _TABLES.items():
+            rows = [r for r in self.steps if not math.isnan(r.get(metric, math.nan))]
+            if not rows:
+                continue
+            floor = _FLOORS[metric]
+            out += [f"**{title}**", ""]
+            for split in dict.fromkeys(r["split"] for r in rows):
+                out += self._table(metric, oracle, floor, form, split, rows)
         dynamics = self.markdown().split("\n\n", 1)[1]
         return "\n".join(out) + "\n" + dynamics
 
+    def _table(self, metric, oracle, floor, form, split, rows) -> list[str]:
+        rows = [r for r in rows if r["split"] == split]
+        names = list(dict.fromkeys(r["predictor"] for r in rows))
+        ks = sorted({r["k"] for r in rows})
+        cell = {(r["predictor"], r["k"]): r for r in rows}
+        best = {k: min(cell[n, k][metric] for n in names if (n, k) in cell) for k in ks}
+        paper = DFAUST[metric][split]
+        shown = [k for k in ks if k in DFAUST_STEPS]
+        head = [f"{k} step{'s' * (k > 1)}" for k in ks] + [f"DFaust {k}" for k in shown]
+        out = [f"| {split} | " + " | ".join(head) + " |", "| --- |" + " --- |" * len(head)]
+        for n in names:
+            cells = []
+            for k in ks:
+                r = cell.get((n, k))
+                text = "-" if r is None else f"{_fmt(form, r[metric])} ({_fmt(form, r[oracle])})"
+                cells.append(f"**{text}**" if r is not None and r[metric] == best[k] else text)
+            ref = paper.get(n)
+            cells += [_fmt(form, ref[DFAUST_STEPS.index(k)]) if ref else "" for k in shown]
+            out.append(f"| {n} | " + " | ".join(cells) + " |")
+        first = names[0]
+        blank = [""] * len(shown)
+        floor_cells = [_fmt(form, cell[first, k][floor]) if (first, k) in cell else "-" for k in ks]
+        n_cells = [str(cell[first, k]["n"]) if (first, k) in cell else "-" for k in ks]
+        out.append("| noise floor | " + " | ".join(floor_cells + blank) + " |")
+        out.append("| rollouts | " + " | ".join(n_cells + blank) + " |")
+        out.append("")
+        return out
+
+    def plot(self, path: Path) -> Path:
+        """A PNG of each metric against the rollout length, one line per predictor, one
+        panel per split (the noise floor dashed); returns its path."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        splits = list(dict.fromkeys(r["split"] for r in self.steps))
+        metrics = [
+            m for m in _TABLES if any(not math.isnan(r.get(m, math.nan)) for r in self.steps)
+        ]
+        fig, axes = plt.subplots(
+            len(metrics), len(splits), figsize=(5.2 * len(splits), 3.6 * len(metrics)),
+            squeeze=False, constrained_layout=True,
+        )  # fmt: skip
+        for i, metric in enumerate(metrics):
+            floor = _FLOORS[metric]
+            for j, split in enumerate(splits):
+                ax = axes[i, j]
+                rows = [r for r in self.steps if r["split"] == split and not math.isnan(r[metric])]
+                for name in dict.fromkeys(r["predictor"] for r in rows):
+                    mine = [r for r in rows if r["predictor"] == name]
+                    ax.plot([r["k"] for r in mine], [r[metric] for r in mine], "o-", label=name)
+                if rows:
+                    first = [r for r in rows if r["predictor"] == rows[0]["predictor"]]
+                    ax.plot([r["k"] for r in first], [r[floor] for r in first], "k--",
+                            label="noise floor (true surface)")  # fmt: skip
+                ax.set_xscale("log", base=2)
+                ax.set_xticks(STEPS, [str(k) for k in STEPS])
+                ax.set_xlabel("rollout steps")
+                ax.set_ylabel(_TABLES[metric][3])
+                ax.set_title(split)
+                ax.legend(fontsize=7)
+        path = Path(path)
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return path
+
+    def wide(self, metric: str) -> list[dict]:
+        """The rows of Table 1 (a) (``metric`` "scan_mm") or (b) ("volume_scan"), as the
+        paper lays them out: one per split and predictor, a column per rollout length, then
+        the paper's DFaust numbers (empty where the paper has no such predictor)."""
+        ks = sorted({r["k"] for r in self.steps if not math.isnan(r.get(metric, math.nan))})
+        cell = {(r["predictor"], r["split"], r["k"]): r[metric] for r in self.steps}
+        out = []
+        for split in dict.fromkeys(r["split"] for r in self.steps):
+            paper = DFAUST[metric][split]
+            for name in dict.fromkeys(r["predictor"] for r in self.steps if r["split"] == split):
+                row = {"split": split, "predictor": name}
+                row |= {f"{k} steps": cell.get((name, split, k), math.nan) for k in ks}
+                ref = paper.get(name)
+                row |= {
+                    f"DFaust {k} steps": ref[DFAUST_STEPS.index(k)] if ref else ""
+                    for k in ks
+                    if k in DFAUST_STEPS
+                }
+                out.append(row)
+        return out
+
     def write(self, out: Path) -> list[Path]:
-        """evaluation.md, steps.csv and dynamics.csv in ``out``; returns their paths."""
+        """In ``out``: evaluation.md (the tables), table1a.csv and table1b.csv (`wide`),
+        steps.csv and dynamics.csv (every row), rollout_errors.png (`plot`); returns their
+        paths."""
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        paths = [out / "evaluation.md", out / "steps.csv", out / "dynamics.csv"]
+        paths = [out / "evaluation.md"]
         tmp = paths[0].with_suffix(".md.tmp")
-        tmp.write_text(self.markdown())
+        tmp.write_text(self.tables())
         tmp.replace(paths[0])
-        for path, rows in zip(paths[1:], (self.steps, self.dynamics), strict=True):
+        tables = {"table1a.csv": self.wide("scan_mm"), "table1b.csv": self.wide("volume_scan")}
+        tables |= {"steps.csv": self.steps, "dynamics.csv": self.dynamics}
+        for name, rows in tables.items():
+            path = out / name
             tmp = path.with_suffix(".csv.tmp")
             with tmp.open("w", newline="") as f:
                 writer = csv.DictWriter(f, list(rows[0]))
                 writer.writeheader()
                 writer.writerows(rows)
             tmp.replace(path)
-        return paths
+            paths.append(path)
+        return [*paths, self.plot(out / "rollout_errors.png")]
+
+
+def _fmt(form: str, x) -> str:
+    return "-" if x is None or math.isnan(x) else form.format(x)
+
+
+# --------------------------------------------------------------------------- the protocol
+
+STAGES = (
+    "rollout",  # the models' steps: encoder, decoder and the observer-point search
+    "meshing",  # marching cubes on the predicted SDF (`rollout.predicted_mesh`)
+    "scan distance",  # scan to predicted and true surface (`metrics.scan_to_mesh_distance`)
+    "truth heights",  # the heights on the true surface (`true_heights`)
+    "volume (prediction)",  # the predictions' inside tests at the cubes' points
+    "volume (reference)",  # the true surface's and the raw scan's (`metrics.winding_numbers`)
+)
+EVALUATION_MODULES = (
+    "minimal_autoavatar.evaluate",
+    "minimal_autoavatar.metrics",
+    "minimal_autoavatar.rollout",
+    "minimal_autoavatar.meshing",
+    "minimal_autoavatar.targets",
+)
+
+
+def evaluation_version() -> str:
+    """A hash of what the evaluation and the models' forward pass compute
+    (`train.code_version` over EVALUATION_MODULES and train.FORWARD_MODULES): a cached
+    result is reused only while it is unchanged."""
+    from minimal_autoavatar.train import FORWARD_MODULES, code_version
+
+    modules = (*FORWARD_MODULES, *EVALUATION_MODULES)
+    return code_version({m: inspect.getsource(importlib.import_module(m)) for m in modules})
+
+
+def predictor_key(predictor) -> str:
+    """A hash of what a predictor predicts with: a reference's kind and template, a learned
+    model's config and every parameter and buffer (so a retrained model gets a new key)."""
+    h = hashlib.sha256()
+    if isinstance(predictor, Reference):
+        h.update(predictor.kind.encode())
+        tensors = {"verts": predictor.template.verts, "faces": predictor.template.faces}
+    else:
+        h.update(repr(predictor.config).encode())
+        tensors = {**dict(predictor.named_parameters()), **dict(predictor.named_buffers())}
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        h.update(f"{name} {t.dtype} {tuple(t.shape)}".encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+class _Clock:
+    """Wall and CPU seconds per stage, exclusive: time inside a nested stage is the inner's."""
+
+    def __init__(self):
+        self.seconds = {s: [0.0, 0.0] for s in STAGES}
+        self._stack: list[list] = []  # [stage, wall at last charge, CPU at last charge]
+
+    def _charge(self) -> None:
+        if self._stack:
+            top, now = self._stack[-1], (time.perf_counter(), time.process_time())
+            self.seconds[top[0]][0] += now[0] - top[1]
+            self.seconds[top[0]][1] += now[1] - top[2]
+            top[1:] = now
+
+    @contextmanager
+    def __call__(self, stage: str):
+        self._charge()
+        self._stack.append([stage, time.perf_counter(), time.process_time()])
+        try:
+            yield
+        finally:
+            self._charge()
+            self._stack.pop()
+            if self._stack:
+                self._stack[-1][1:] = (time.perf_counter(), time.process_time())
+
+
+def _sdf_inside(pred, points: np.ndarray, chunk: int = 1 << 15) -> np.ndarray:
+    """(P,) bool: where the predicted SDF is negative at the points (P, 3)."""
+    x = torch.as_tensor(points, dtype=torch.float32, device=pred.verts.device)
+    with torch.no_grad():
+        return (
+            torch.cat([pred(x[i : i + chunk]) < 0 for i in range(0, len(x), chunk)]).cpu().numpy()
+        )
+
+
+def rollout_predictor(
+    predictor,
+    seq,
+    scan_h: torch.Tensor,
+    start: int,
+    n_steps: int,
+    resolution: int | None,
+    mesh_steps=(),
+    probes: dict | None = None,
+    clock: _Clock | None = None,
+    heights_steps=None,
+) -> tuple[torch.Tensor, dict, dict]:
+    """Frames start .. start + n_steps - 1 of ``seq`` predicted from the ground-truth heights
+    of the frames before ``start`` alone.
+
+    scan_h: (N, V) the sequence's heights on the raw scans (`targets.scan_heights`).
+
+    predictor: a `Reference` or an `AutoAvatar` (pose-only models predict every frame from
+    its poses; the full model rolls out on its own heights, features of FROZEN_PARTS frozen).
+    mesh_steps: the steps k (1-based) whose mesh to return, at ``resolution``. probes:
+    {k: points (P, 3)} to test for inside at step k: the SDF's sign (a learned model) or the
+    closed displaced template (`metrics.inside_closed_mesh`). clock: charged by `STAGES`.
+    heights_steps: the steps whose heights are needed (default: all); a pose-only model
+    predicts only those and the steps of ``mesh_steps`` and ``probes``, and the full model
+    searches for the heights of those alone when it feeds back its prior heights
+    (`rollout.rollout`'s ``measure_frames``); the heights of the others are NaN.
+    Returns (heights (n_steps, V), {k: (verts, faces)}, {k: inside (P,) bool}).
+    """
+    probes, clock = probes or {}, clock or _Clock()
+    q, t = seq.fit_quats, seq.fit_trans
+    heights, meshes, inside = [], {}, {}
+    if isinstance(predictor, Reference):
+        tpl = predictor.template
+        if predictor.kind == "hold":
+            h = fill_missing_heights(scan_h[start - 1], tpl.faces)
+        else:
+            h = torch.zeros(tpl.num_verts)
+        for k in range(1, n_steps + 1):
+            heights.append(h)
+            if k in mesh_steps or k in probes:
+                v, n = pose_template(tpl, q[start + k - 1], t[start + k - 1])
+                mesh = ((v + h[:, None] * n).numpy(), tpl.faces.numpy())
+                if k in mesh_steps:
+                    meshes[k] = mesh
+                if k in probes:
+                    with clock("volume (prediction)"):
+                        inside[k] = inside_closed_mesh(probes[k], *mesh)
+        return torch.stack(heights), meshes, inside
+
+    def measure(k, pred):
+        if k in mesh_steps:
+            with clock("meshing"):
+                meshes[k] = predicted_mesh(pred, resolution)
+        if k in probes:
+            with clock("volume (prediction)"):
+                inside[k] = _sdf_inside(pred, probes[k])
+
+    model: AutoAvatar = predictor
+    T = model.history
+    wanted = set(range(1, n_steps + 1)) if heights_steps is None else set(heights_steps)
+    with clock("rollout"):
+        if model.uses_heights:  # the autoregression: the model's own heights after step 1
+            result = rollout(
+                model, q, t, start, n_steps, scan_h[start - T : start],
+                callback=lambda frame, pred, _h: measure(frame - start + 1, pred),
+                measure_frames={start + k - 1 for k in wanted},
+            )  # fmt: skip
+            return result.heights, meshes, inside
+        heights = torch.full((n_steps, model.template.num_verts), math.nan)
+        with torch.no_grad():
+            for k in sorted(wanted | set(mesh_steps) | set(probes)):
+                a = start + k - 1
+                pred = model.predict(None, q[a - T : a + 1], t[a - T : a + 1])
+                if k in wanted:
+                    heights[k - 1] = model.heights_from_prediction(pred).cpu()
+                measure(k, pred)
+    return heights, meshes, inside
+
+
+class _Truth:
+    """What every predictor is compared with on one rollout, each part computed when first
+    asked for: the true surface's and the scan's heights, the scan points near the body, the
+    noise floor, the cubes' points and the references' volume descriptors (kept in ``memo``,
+    shared by the rollouts that cover a frame, and, the descriptors, on disk in ``cache``)."""
+
+    def __init__(self, dataset, subject, motion, start, n_steps, body, offsets, clock, cache,
+                 memo):  # fmt: skip
+        self.dataset, self.subject, self.motion = dataset, subject, motion
+        self.start, self.n_steps, self.body, self.offsets = start, n_steps, body, offsets
+        self.clock, self.cache, self.memo = clock, cache, memo
+        self.frames = list(range(start, start + n_steps))
+        self.faces = dataset.template(subject).faces.numpy()
+        self.seq = dataset.sequence(subject, motion)
+        self.scan_h = scan_heights(dataset, subject, motion)
+        self.offsets_true = dataset.oracle(subject, motion).dynamic_offsets[self.frames]
+        self._h_true = self._true = self._fit = None
+
+    @property
+    def h_true(self) -> torch.Tensor:
+        """(n_steps, V) the heights on the true surface (each frame measured once per
+        `evaluate`, in ``memo``)."""
+        if self._h_true is None:
+            todo = [a for a in self.frames if ("h_true", self.motion, a) not in self.memo]
+            if todo:
+                with self.clock("truth heights"):
+                    h = true_heights(self.dataset, self.subject, self.motion, todo)
+                self.memo.update(
+                    {("h_true", self.motion, a): x for a, x in zip(todo, h, strict=True)}
+                )
+            self._h_true = torch.stack([self.memo["h_true", self.motion, a] for a in self.frames])
+        return self._h_true
+
+    def true_surface(self, k: int) -> np.ndarray:
+        if self._true is None:
+            self._true = self.dataset.true_surface(self.subject, self.motion).numpy()
+        return self._true[self.start + k - 1]
+
+    def scan_points(self, k: int) -> np.ndarray:
+        frame = self.start + k - 1
+        if self._fit is None:
+            self._fit = self.dataset.fitted_body(self.subject, self.motion)[0]
+        return scan_points_near_body(self.seq.scan_points[frame].numpy(), self._fit[frame])
+
+    def floor_mm(self, k: int) -> float:
+        with self.clock("scan distance"):
+            d = scan_to_mesh_distance(self.scan_points(k), self.true_surface(k), self.faces)
+        return 1e3 * float(d.mean())
+
+    def probes(self, k: int) -> np.ndarray:
+        """(Vb * S, 3) the cubes' points at step k, around the true surface's body vertices."""
+        return (self.true_surface(k)[self.body][:, None] + self.offsets).reshape(-1, 3)
+
+    def references(self, steps) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """{k: (true, scan)}: the volume descriptors (Vb,) at each of the steps of the true
+        surface (exact, closed) and of the raw scan (winding number >= 1/2); the scans that
+        are needed regenerated together (`Dataset.scans`)."""
+        frames = {k: self.start + k - 1 for k in steps}
+        todo = []
+        for k, frame in frames.items():
+            key = ("volume", self.motion, frame)
+            path = self._reference_path(frame)
+            if key not in self.memo and path is not None and path.exists():
+                with np.load(path) as f:
+                    self.memo[key] = f["true"], f["scan"]
+            if key not in self.memo:
+                todo.append(k)
+        if todo:
+            with self.clock("volume (reference)"):
+                shape = self.offsets.shape[:2]
+                scans = self.dataset.scans(self.subject, self.motion, [frames[k] for k in todo])
+                for k, scan in zip(todo, scans, strict=True):
+                    points = self.probes(k)
+                    inside = inside_closed_mesh(points, self.true_surface(k), self.faces)
+                    w = winding_numbers(points, scan.points, scan.faces)
+                    true = volume_descriptor(inside.reshape(shape))
+                    seen = volume_descriptor((w >= 0.5).reshape(shape))
+                    self.memo["volume", self.motion, frames[k]] = true, seen
+                    path = self._reference_path(frames[k])
+                    if path is not None:
+                        path.parent.mkdir(parents=True, exist_ok=True)
+                        tmp = path.with_name(path.stem + ".tmp.npz")
+                        np.savez(tmp, true=true, scan=seen)
+                        os.replace(tmp, path)
+        return {k: self.memo["volume", self.motion, frame] for k, frame in frames.items()}
+
+    def _reference_path(self, frame: int) -> Path | None:
+        if self.cache is None:
+            return None
+        return self.cache / "references" / f"{self.subject}-{self.motion}-{frame}.npz"
+
+
+def _rollout_record(predictor, truth: _Truth, reach, volume: bool, resolution, soft) -> dict:
+    """One predictor on one rollout: {"rows": {k: metrics}, "dynamics": `dynamics_stats`},
+    lengths in mm, volume errors as `metrics.volume_change_error`."""
+    body = torch.from_numpy(truth.body)
+    mesh_steps = reach if resolution is not None else ()
+    vol = sorted({j for k in reach if k >= 2 for j in (k - 1, k)}) if volume else []
+    need = min(DYNAMICS_STEPS, truth.n_steps)
+    h, meshes, inside = rollout_predictor(
+        predictor, truth.seq, truth.scan_h, truth.start, truth.n_steps, resolution, mesh_steps,
+        probes={k: truth.probes(k) for k in vol}, clock=truth.clock,
+        heights_steps=set(range(1, need + 1)) | set(reach),
+    )  # fmt: skip
+    shape = truth.offsets.shape[:2]
+    desc = {k: volume_descriptor(inside[k].reshape(shape)) for k in inside}
+    refs = truth.references(vol) if vol else {}
+    rows = {}
+    for k in reach:
+        i = k - 1
+        h_true, h_scan = truth.h_true[i], truth.scan_h[truth.start + i]
+        ok_true = body & ~missing_heights(h_true)
+        ok_scan = body & ~missing_heights(h_scan)
+        row = dict.fromkeys(
+            ("scan_mm", "floor_mm", "volume_scan", "volume_true", "volume_floor"), math.nan
+        )
+        row["oracle_mm"] = 1e3 * float((h[i] - h_true).abs()[ok_true].mean())
+        row["heights_mm"] = 1e3 * float((h[i] - h_scan).abs()[ok_scan].mean())
+        if k in meshes:
+            with truth.clock("scan distance"):
+                row["scan_mm"] = 1e3 * float(
+                    scan_to_mesh_distance(truth.scan_points(k), *meshes[k]).mean()
+                )
+            row["floor_mm"] = truth.floor_mm(k)
+        if k in desc and k - 1 in desc:
+            pred = np.stack([desc[k - 1], desc[k]])
+            (true0, scan0), (true1, scan1) = refs[k - 1], refs[k]
+            true, scan = np.stack([true0, true1]), np.stack([scan0, scan1])
+            row["volume_scan"] = float(volume_change_error(scan, pred)[0])
+            row["volume_true"] = float(volume_change_error(true, pred)[0])
+            row["volume_floor"] = float(volume_change_error(scan, true)[0])
+        rows[k] = row
+    dynamics = dynamics_stats(h[:need], truth.offsets_true[:need], soft, body)
+    return {"rows": rows, "dynamics": dynamics}
+
+
+def _true_dynamics(truth: _Truth, n: int, soft) -> dict:
+    """The true surface's `dynamics_stats` over the first n steps of a rollout."""
+    h, offsets = truth.h_true[:n], truth.offsets_true[:n]
+    return {"dynamics": dynamics_stats(h, offsets, soft, torch.from_numpy(truth.body))}
+
+
+def _cached(path: Path | None, compute, *args) -> dict:
+    """The record at ``path`` (JSON), else ``compute(*args)`` written there (atomically)."""
+    if path is not None and path.exists():
+        record = json.loads(path.read_text())
+        record["rows"] = {int(k): v for k, v in record.get("rows", {}).items()}
+        return record
+    record = compute(*args)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(record))
+        os.replace(tmp, path)
+    return record
 
 
 def evaluate(
@@ -397,6 +836,8 @@ def evaluate(
     resolution: int | None = 128,
     max_rollouts: int | None = None,
     progress: bool = False,
+    volume: bool = True,
+    cache: str | Path | None = None,
 ) -> Evaluation:
     """All ``predictors`` on the same rollouts of ``subject``'s evaluation clips.
 
@@ -404,9 +845,12 @@ def evaluate(
     A rollout starts every ``every`` frames of each clip (from its ``every``-th frame) as long
     as DYNAMICS_STEPS (or max(steps), if fewer) steps fit, and runs max(steps) steps or to
     the clip's end; the error after k steps averages the rollouts that reach k.
-    resolution: of the learned models' meshes; None skips the meshes (heights only: scan_mm
-    and floor_mm are NaN, a few times faster). max_rollouts: per split, for a quick check.
-    Returns an `Evaluation`.
+    resolution: of the learned models' meshes; None skips the meshes (scan_mm and floor_mm
+    are NaN, a few times faster). volume: the volume change after k >= 2 steps (False: NaN).
+    max_rollouts: per split, for a quick check. cache: a folder where each predictor's
+    record of each rollout is kept, keyed by `predictor_key`, `evaluation_version`, the
+    dataset and these arguments: a second call computes only what is missing (a model that
+    changed, a run that was interrupted). Returns an `Evaluation`, its ``seconds`` by stage.
     """
     names = [predictor_name(p) for p in predictors]
     if len(set(names)) != len(names):
@@ -417,8 +861,13 @@ def evaluate(
     tpl = dataset.template(subject)
     body = ~tpl.part_mask(*FROZEN_PARTS)
     soft = (tpl.soft_regions.max(1).values > 0.5) & body
-    faces = tpl.faces.numpy()
+    offsets = cube_offsets(tpl.num_verts)[body.numpy()]
     need = min(DYNAMICS_STEPS, steps[-1])
+    clock, folder, memo = _Clock(), None, {}
+    if cache is not None:
+        settings = repr((dataset.manifest_hash, subject, steps, resolution, volume))
+        digest = hashlib.sha256(f"{settings} {evaluation_version()}".encode()).hexdigest()[:16]
+        folder = Path(cache) / digest
     result = Evaluation()
     for split in splits:
         clips = [c for c in dataset.splits[split] if c.subject == subject]
@@ -433,45 +882,32 @@ def evaluate(
 
             jobs = tqdm(jobs, desc=f"{split} rollouts")
         for clip, a in jobs:
-            seq = dataset.sequence(subject, clip.motion)
-            scan_h = scan_heights(dataset, subject, clip.motion)
             n_steps = min(steps[-1], clip.stop - a)
-            frames = list(range(a, a + n_steps))
-            h_true = true_heights(dataset, subject, clip.motion, frames)
-            h_scan = scan_h[frames]
-            true_mesh = dataset.true_surface(subject, clip.motion)
-            fit = dataset.fitted_body(subject, clip.motion)[0]
-            offsets = dataset.oracle(subject, clip.motion).dynamic_offsets[frames]
             reach = [k for k in steps if k <= n_steps]
-            dyn["true surface"].append(dynamics_stats(h_true[:need], offsets[:need], soft, body))
+            truth = _Truth(dataset, subject, clip.motion, a, n_steps, body.numpy(), offsets,
+                           clock, folder, memo)  # fmt: skip
+            job = f"{clip.motion}-{a}-{n_steps}.json"
+            where = folder / "true_surface" / job if folder is not None else None
+            record = _cached(where, _true_dynamics, truth, min(need, n_steps), soft)
+            dyn["true surface"].append(record["dynamics"])
             for name, p in zip(names, predictors, strict=True):
-                mesh_steps = reach if resolution is not None else ()
-                h, meshes = rollout_predictor(p, seq, scan_h, a, n_steps, resolution, mesh_steps)
-                dyn[name].append(dynamics_stats(h[:need], offsets[:need], soft, body))
+                where = folder / predictor_key(p) / job if folder is not None else None
+                record = _cached(where, _rollout_record, p, truth, reach, volume, resolution, soft)
+                dyn[name].append(record["dynamics"])
                 for k in reach:
-                    i, frame = k - 1, a + k - 1
-                    ok_true = body & ~missing_heights(h_true[i])
-                    ok_scan = body & ~missing_heights(h_scan[i])
-                    row = {"scan_mm": math.nan, "floor_mm": math.nan}
-                    if k in meshes:
-                        pts = scan_points_near_body(seq.scan_points[frame].numpy(), fit[frame])
-                        row["scan_mm"] = scan_to_mesh_distance(pts, *meshes[k]).mean()
-                        true_frame = true_mesh[frame].numpy()
-                        row["floor_mm"] = scan_to_mesh_distance(pts, true_frame, faces).mean()
-                    row["oracle_mm"] = (h[i] - h_true[i]).abs()[ok_true].mean()
-                    row["heights_mm"] = (h[i] - h_scan[i]).abs()[ok_scan].mean()
-                    acc[name, k].append(row)
+                    acc[name, k].append(record["rows"][k])
         for name in names:
             for k in steps:
                 rows = acc[name, k]
                 if rows:
                     result.steps.append(
                         {"predictor": name, "split": split, "k": k, "n": len(rows)}
-                        | {m: 1e3 * float(np.mean([float(r[m]) for r in rows])) for m in rows[0]}
+                        | {m: float(np.mean([float(r[m]) for r in rows])) for m in rows[0]}
                     )
         for name, rows in dyn.items():
             result.dynamics.append(
                 {"predictor": name, "split": split, "n": len(rows)}
                 | {m: _nanmean([r[m] for r in rows]) for m in rows[0]}
             )
+    result.seconds = {s: tuple(v) for s, v in clock.seconds.items()}
     return result

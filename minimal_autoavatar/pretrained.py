@@ -178,9 +178,11 @@ def evaluate_shipped(
     resolution: int | None = 128,
     max_rollouts: int | None = None,
     progress: bool = False,
+    cache=None,
 ) -> Evaluation:
     """Table 1 on the tutorial data: Template, Hold and every shipped model (the full one
-    last) on the same rollouts of both splits (`evaluate.evaluate`, its arguments)."""
+    last) on the same rollouts of both splits, both metrics (`evaluate.evaluate`, its
+    arguments)."""
     from data_synth.dataset import Dataset
 
     dataset = dataset or Dataset("tutorial")
@@ -191,5 +193,5 @@ def evaluate_shipped(
     predictors = [Reference("template", tpl), Reference("hold", tpl), *models[::-1]]
     return evaluate(
         predictors, dataset, subject, steps=steps, resolution=resolution,
-        max_rollouts=max_rollouts, progress=progress,
+        max_rollouts=max_rollouts, progress=progress, cache=cache,
     )  # fmt: skip

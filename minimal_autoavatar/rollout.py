@@ -22,6 +22,7 @@ surface.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -134,6 +135,7 @@ def rollout(
     mesh_resolution: int | None = None,
     callback: Callable[[int, Prediction, torch.Tensor], None] | None = None,
     progress: bool = False,
+    measure_frames=None,
 ) -> RolloutResult:
     """Roll the model out for ``n_steps`` frames from frame ``start``.
 
@@ -144,6 +146,10 @@ def rollout(
     freeze: keep the features of FROZEN_PARTS at those of the first predicted frame.
     mesh_resolution: when given, a mesh per predicted frame at this resolution.
     callback: called as callback(frame, prediction, heights) after every step.
+    measure_frames: the frames whose heights to measure (default: all). Only a model that
+    feeds back its prior heights (``ModelConfig.feed_back_prior``) can leave frames out (the
+    others need every frame's heights for their history); a frame left out costs no
+    observer-point search, and its heights are NaN.
     Returns a `RolloutResult`.
     """
     check_shape("quats", quats, (-1, 24, 4), "Pass the sequence's fitted poses (F, 24, 4).")
@@ -179,10 +185,18 @@ def rollout(
 
         steps = tqdm(steps, desc="rollout", unit="frame")
     heights = []
+    prior = model.config.feed_back_prior
     for a in steps:
-        pred, H = rollout_step(model, H, quats[a - T : a + 1], trans[a - T : a + 1], frozen)
-        measured = H[-1]  # the heights of the predicted surface
-        if model.config.feed_back_prior:  # the history takes the prior heights instead
+        window = quats[a - T : a + 1], trans[a - T : a + 1]
+        if not prior or measure_frames is None or a in measure_frames:
+            pred, H = rollout_step(model, H, *window, frozen)
+            measured = H[-1]  # the heights of the predicted surface
+        else:
+            with torch.no_grad():
+                pred = model.predict(H, *window, frozen=frozen)
+            measured = torch.full((V,), math.nan, device=device)
+            H = torch.cat((H[1:], measured[None]), dim=0)
+        if prior:  # the history takes the prior heights instead
             H = torch.cat((H[:-1], model.next_heights(pred)[None]), dim=0)
         if freeze and frozen is None:
             frozen = pred.detach()

@@ -283,3 +283,25 @@ def test_template_prior_benchmark_measures_every_mesh(tiny_model, tiny_dataset):
     without = SimpleNamespace(config=model_config("Ours", "tutorial"))  # the paper's: no prior
     with pytest.raises(ValueError, match="no prior heights"):
         script.prior_distances(without, tiny_dataset, "B", resolution=32)
+
+
+def test_evaluation_stages_add_up_and_split_the_rollout():
+    """benchmarks/evaluate.py's breakdown: every stage of `evaluate.STAGES`, the models'
+    steps split into the network and the observer-point search, the rest what no stage
+    claims, the rows summing to the whole run."""
+    from minimal_autoavatar.evaluate import STAGES
+
+    script = _script("evaluate")
+    seconds = {s: (10.0 * (i + 1), 9.0 * (i + 1)) for i, s in enumerate(STAGES)}
+    table = script.stage_table(seconds, [4.0, 3.0], wall=300.0, cpu=250.0)
+    rows = [line.split(" | ") for line in table.splitlines()[2:]]
+    walls = {r[0].lstrip("| "): float(r[1]) for r in rows}
+    assert walls["rollout: the network (encoder and decoder)"] == 6  # 10 - 4
+    assert walls["rollout: the observer-point search (heights)"] == 4
+    assert walls["the rest (loading the models and data, the tables)"] == 300 - 210
+    assert sum(w for s, w in walls.items() if s != "all") == walls["all"] == 300
+    assert len(rows) == len(STAGES) + 3  # the rollout in two, the rest, all
+    # The search is timed where the models call it.
+    calls = []
+    timed = script._timed(lambda x: calls.append(x) or 2 * x, spent := [0.0, 0.0])
+    assert timed(3) == 6 and calls == [3] and spent[0] >= 0 and spent[1] >= 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -15,6 +16,7 @@ from minimal_autoavatar.evaluate import (
     Reference,
     dynamics_stats,
     evaluate,
+    predictor_key,
     predictor_name,
     rollout_predictor,
     true_heights,
@@ -67,13 +69,15 @@ def test_reference_predictors(tiny):
     a, n = 12, 4
     hold = Reference("hold", tpl)
     scan_h = scan_heights(tiny, "B", "one_leg_jump")
-    h, meshes = rollout_predictor(hold, seq, scan_h, a, n, None, mesh_steps=(1, 3))
+    h, meshes, _ = rollout_predictor(hold, seq, scan_h, a, n, None, mesh_steps=(1, 3))
     want = fill_missing_heights(scan_h[a - 1], tpl.faces)
     assert torch.equal(h, want.expand(n, -1)) and not missing_heights(h).any()
     v, f = meshes[3]
     verts, normals = pose_template(tpl, seq.fit_quats[a + 2], seq.fit_trans[a + 2])
     torch.testing.assert_close(torch.as_tensor(v), verts + want[:, None] * normals)
-    h0, m0 = rollout_predictor(Reference("template", tpl), seq, scan_h, a, n, None, mesh_steps=(2,))
+    h0, m0, _ = rollout_predictor(
+        Reference("template", tpl), seq, scan_h, a, n, None, mesh_steps=(2,)
+    )
     assert torch.equal(h0, torch.zeros_like(h0))
     v0, _ = m0[2]
     posed = pose_template(tpl, seq.fit_quats[a + 1], seq.fit_trans[a + 1])[0]
@@ -89,7 +93,7 @@ def test_evaluate_puts_every_predictor_side_by_side(tiny, model, tmp_path):
     tpl = tiny.template("B")
     refs = [Reference("template", tpl), Reference("hold", tpl)]
     e = evaluate([*refs, model], tiny, "B", ("extrapolation",), steps=(1, 2, 8), every=10,
-                 resolution=32)  # fmt: skip
+                 resolution=32, volume=False)  # fmt: skip
     names = {r["predictor"] for r in e.steps}
     assert names == {"Template", "Hold", "Ours"}
     for r in e.steps:
@@ -108,7 +112,7 @@ def test_evaluate_puts_every_predictor_side_by_side(tiny, model, tmp_path):
     md = e.markdown()
     assert "| Hold | extrapolation | 8 | 2 |" in md and "true surface" in md
     paths = e.write(tmp_path / "eval")
-    with paths[1].open() as f:
+    with paths[3].open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == len(e.steps) == 3 * 3
     assert float(rows[0]["scan_mm"]) == pytest.approx(e.steps[0]["scan_mm"])
@@ -120,34 +124,46 @@ def test_evaluate_puts_every_predictor_side_by_side(tiny, model, tmp_path):
 
 
 def test_tables_pivot_the_steps_and_bold_the_closest_to_the_scan():
-    """`Evaluation.tables`: per split a row per predictor and a column per rollout length,
-    "scan (true surface)" mm, the lowest scan distance of each column in bold, then the noise
-    floor and the rollouts of each column, then the dynamics table."""
+    """`Evaluation.tables`, laid out as Table 1: per metric and split a row per predictor
+    and a column per rollout length, "against the scan (against the true surface)", the
+    lowest of each column against the scan in bold, the paper's DFaust numbers of the
+    predictors it has beside them, then the noise floor and the rollouts of each column,
+    then the dynamics table."""
 
-    def row(p, split, k, scan, oracle, n=4):
+    def row(p, split, k, scan, oracle, vol=math.nan, n=4):
         return dict(predictor=p, split=split, k=k, n=n, scan_mm=scan, floor_mm=1.3 + k / 100,
-                    oracle_mm=oracle, heights_mm=0.0)  # fmt: skip
+                    oracle_mm=oracle, heights_mm=0.0, volume_scan=vol, volume_true=vol / 3,
+                    volume_floor=0.004)  # fmt: skip
 
     e = Evaluation(
         steps=[row("Hold", "interpolation", 1, 2.13, 2.55),
-               row("Hold", "interpolation", 8, 4.87, 6.14),
+               row("Hold", "interpolation", 8, 4.87, 6.14, 0.0125),
                row("Ours", "interpolation", 1, 1.82, 2.47),
-               row("Ours", "interpolation", 8, 5.01, 4.49),
+               row("Ours", "interpolation", 8, 5.01, 4.49, 0.0093),
                row("Ours", "extrapolation", 1, 1.81, 1.50)],
         dynamics=[dict(predictor="Ours", split="interpolation", n=4, corr=0.61, wobble_mm=0.17,
                        flips=0.17)],
     )  # fmt: skip
-    text = e.tables()
-    interp, extrap, dynamics = text.split("\n\n", 2)
+    title_a, interp, extrap, title_b, volume, dynamics = e.tables().split("\n\n", 5)
+    assert title_a.startswith("**(a) mean scan-to-prediction distance")
     assert interp.splitlines() == [
-        "| interpolation | 1 step | 8 steps |",
-        "| --- | --- | --- |",
-        "| Hold | 2.13 (2.55) | **4.87 (6.14)** |",
-        "| Ours | **1.82 (2.47)** | 5.01 (4.49) |",
-        "| noise floor | 1.31 | 1.38 |",
-        "| rollouts | 4 | 4 |",
+        "| interpolation | 1 step | 8 steps | DFaust 1 | DFaust 8 |",
+        "| --- | --- | --- | --- | --- |",
+        "| Hold | 2.13 (2.55) | **4.87 (6.14)** |  |  |",
+        "| Ours | **1.82 (2.47)** | 5.01 (4.49) | 1.57 | 3.63 |",
+        "| noise floor | 1.31 | 1.38 |  |  |",
+        "| rollouts | 4 | 4 |  |  |",
     ]
-    assert extrap.splitlines()[2] == "| Ours | **1.81 (1.50)** |"
+    assert extrap.splitlines()[2] == "| Ours | **1.81 (1.50)** | 1.15 |"
+    assert title_b.startswith("**(b) mean squared error of the volume change")
+    assert volume.splitlines() == [  # no volume change after one step: the paper's (b) too
+        "| interpolation | 8 steps | DFaust 8 |",
+        "| --- | --- | --- |",
+        "| Hold | 0.01250 (0.00417) |  |",
+        "| Ours | **0.00930 (0.00310)** | 0.01258 |",
+        "| noise floor | 0.00400 |  |",
+        "| rollouts | 4 |  |",
+    ]
     assert "| Ours | interpolation | 4 | 0.61 | 0.17 | 17 % |" in dynamics
 
 
@@ -158,3 +174,86 @@ def test_scan_distance_of_a_mesh_helper_is_exact_on_a_plane():
     faces = np.array([[0, 1, 2], [1, 3, 2]])
     d = scan_to_mesh_distance(np.array([[0.5, 0.5, 0.002], [0.2, 0.3, -0.01]]), verts, faces)
     np.testing.assert_allclose(d, [0.002, 0.01])
+
+
+def test_volume_change_beside_its_floor_and_recomputed_by_hand(tiny, model, tmp_path):
+    """Table 1 (b) for Hold, recomputed from the metric's parts: the cubes around the true
+    surface's body vertices, inside the held, reposed template, against the true surface."""
+    from minimal_autoavatar.metrics import (
+        cube_offsets,
+        inside_closed_mesh,
+        volume_change_error,
+        volume_descriptor,
+    )
+
+    tpl = tiny.template("B")
+    hold = Reference("hold", tpl)
+    e = evaluate([hold, model], tiny, "B", ("extrapolation",), steps=(1, 2, 4), every=10,
+                 resolution=None, max_rollouts=1)  # fmt: skip
+    for name in ("Hold", "Ours"):
+        assert math.isnan(e.value(name, "extrapolation", 1, "volume_scan"))
+        for k in (2, 4):
+            for m in ("volume_scan", "volume_true", "volume_floor"):
+                assert 0 < e.value(name, "extrapolation", k, m) < 0.1, (name, k, m)
+    for k in (2, 4):  # the floor is the true surface's error against the scan: one per step
+        floors = {e.value(n, "extrapolation", k, "volume_floor") for n in ("Hold", "Ours")}
+        assert len(floors) == 1
+    clip = tiny.splits["extrapolation"][0]
+    a = clip.start + 10  # the first rollout
+    body = ~tpl.part_mask(*FROZEN_PARTS).numpy()
+    offsets = cube_offsets(tpl.num_verts)[body]
+    seq, true = tiny.sequence("B", clip.motion), tiny.true_surface("B", clip.motion)
+    held = fill_missing_heights(scan_heights(tiny, "B", clip.motion)[a - 1], tpl.faces)
+    faces = tpl.faces.numpy()
+    desc = {"true": [], "hold": []}
+    for frame in (a, a + 1):  # steps 1 and 2
+        points = (true[frame].numpy()[body][:, None] + offsets).reshape(-1, 3)
+        v, n = pose_template(tpl, seq.fit_quats[frame], seq.fit_trans[frame])
+        for kind, verts in (
+            ("true", true[frame].numpy()),
+            ("hold", (v + held[:, None] * n).numpy()),
+        ):
+            inside = inside_closed_mesh(points, verts, faces).reshape(offsets.shape[:2])
+            desc[kind].append(volume_descriptor(inside))
+    want = volume_change_error(np.stack(desc["true"]), np.stack(desc["hold"]))[0]
+    assert e.value("Hold", "extrapolation", 2, "volume_true") == pytest.approx(want, rel=1e-9)
+    paths = e.write(tmp_path / "eval")
+    names = ["evaluation.md", "table1a.csv", "table1b.csv", "steps.csv", "dynamics.csv"]
+    assert [p.name for p in paths] == [*names, "rollout_errors.png"]
+    assert "**(b) mean squared error of the volume change" in paths[0].read_text()
+    with paths[2].open() as f:  # Table 1 (b) as the paper lays it out
+        table = list(csv.DictReader(f))
+    assert [r["predictor"] for r in table] == ["Hold", "Ours"]
+    assert list(table[1])[2:] == ["2 steps", "4 steps", "DFaust 2 steps", "DFaust 4 steps"]
+    assert float(table[0]["2 steps"]) == pytest.approx(e.value("Hold", "extrapolation", 2,
+                                                                "volume_scan"))  # fmt: skip
+    assert table[0]["DFaust 2 steps"] == "" and float(table[1]["DFaust 2 steps"]) == 0.00567
+    assert paths[-1].stat().st_size > 10_000
+
+
+def test_a_cached_evaluation_computes_only_what_changed(tiny, model, tmp_path):
+    import copy
+
+    tpl = tiny.template("B")
+    hold = Reference("hold", tpl)
+    args = dict(splits=("extrapolation",), steps=(1, 2), every=10, resolution=None,
+                max_rollouts=2, cache=tmp_path / "cache")  # fmt: skip
+    first = evaluate([hold, model], tiny, "B", **args)
+    assert first.seconds["volume (reference)"][0] > 0 and first.seconds["rollout"][0] > 0
+    again = evaluate([hold, model], tiny, "B", **args)
+    same = repr  # NaN (no volume change after one step) is not equal to itself
+    assert same(again.steps) == same(first.steps) and same(again.dynamics) == same(first.dynamics)
+    assert all(wall == 0 for wall, _ in again.seconds.values()), again.seconds
+    changed = copy.deepcopy(model)
+    with torch.no_grad():
+        next(changed.parameters()).add_(1e-3)
+    assert predictor_key(changed) != predictor_key(model)
+    assert predictor_key(copy.deepcopy(model)) == predictor_key(model)
+    third = evaluate([hold, changed], tiny, "B", **args)
+    assert third.seconds["rollout"][0] > 0  # the changed model is evaluated again ...
+    assert third.seconds["volume (reference)"][0] == 0  # ... against the cached references
+    hold_rows = [r for r in third.steps if r["predictor"] == "Hold"]
+    assert same(hold_rows) == same([r for r in first.steps if r["predictor"] == "Hold"])
+    # Another evaluation (here: other steps) does not read these records.
+    other = evaluate([hold], tiny, "B", **{**args, "steps": (1, 3)})
+    assert other.seconds["truth heights"][0] > 0 and {r["k"] for r in other.steps} == {1, 3}

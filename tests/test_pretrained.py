@@ -71,7 +71,7 @@ def side_by_side(tutorial, shipped):
     tpl = tutorial.template("B")
     models = [shipped[n][0] for n in P.SHIPPED_NAMES]
     return evaluate([Reference("hold", tpl), *models], tutorial, "B", steps=(1, 2, 4, 8),
-                    resolution=None)  # fmt: skip
+                    resolution=None, volume=False)  # fmt: skip
 
 
 @pytest.mark.parametrize("split", ["interpolation", "extrapolation"])

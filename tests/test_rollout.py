@@ -165,3 +165,31 @@ def test_feed_back_prior_puts_the_prior_heights_in_the_history(model, tiny, monk
     with pytest.raises(ValueError, match="feed_back_prior"):
         pose_only = dataclasses.replace(model.config.encoder, with_heights=False)
         dataclasses.replace(model.config, encoder=pose_only, feed_back_prior=True)
+
+
+def test_measuring_some_frames_leaves_the_rollout_unchanged(model, tiny):
+    """`rollout`'s measure_frames: a model that feeds back its prior heights needs no
+    observer-point search on the frames left out (their heights NaN), and its rollout is the
+    same; one that feeds back the measured heights measures every frame regardless."""
+    fb = AutoAvatar(dataclasses.replace(model.config, feed_back_prior=True), tiny.template("B"))
+    fb.load_state_dict(model.state_dict())
+    fb.eval()
+    seq = tiny.sequence("B", "jumping_jacks")
+    args = (seq.fit_quats, seq.fit_trans, 5, 6)
+    for m in (fb, model):
+        features = {True: [], False: []}
+        results = {}
+        for some in (False, True):
+            res = rollout(
+                m, *args, history=JJ(tiny)[2:5], measure_frames={5, 8} if some else None,
+                callback=lambda a, pred, h, out=features[some]: out.append(pred.Z),
+            )  # fmt: skip
+            results[some] = res.heights
+        for z_all, z_some in zip(features[False], features[True], strict=True):
+            assert torch.equal(z_all, z_some)  # the same predictions, frame by frame
+        if m is fb:
+            kept = [0, 3]  # frames 5 and 8
+            assert torch.equal(results[True][kept], results[False][kept])
+            assert torch.isnan(results[True][[1, 2, 4, 5]]).all()
+        else:
+            assert torch.equal(results[True], results[False])
