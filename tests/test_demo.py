@@ -22,14 +22,25 @@ def test_demo_runs_every_stage(tmp_path, monkeypatch, capsys):
 
 def test_evaluate_command_in_fast_mode(tmp_path, monkeypatch, capsys):
     """`python -m minimal_autoavatar evaluate` on the shipped models, fast mode: every
-    predictor in one Markdown table and two CSV files."""
+    predictor in Table 1 (a) and (b), their CSV files and the plot; a second run reads every
+    rollout from the cache."""
     monkeypatch.setenv("AUTOAVATAR_FAST", "1")
     assert main(["evaluate", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     for name in ("| Template |", "| Hold |", "| Pose |", "| Pose+dPose |", "| Ours |"):
         assert name in out, name
     md = (tmp_path / "evaluation.md").read_text()
-    assert md.count("| Ours | interpolation |") == 4 + 1  # steps 1, 2, 4, 8 and the dynamics
+    assert "**(a) mean scan-to-prediction distance" in md and "**(b) mean squared error" in md
+    # a row per table and split, and one per split in the dynamics table
+    assert md.count("| Ours |") == 2 * 2 + 2 and md.count("| Ours | interpolation |") == 1
     with (tmp_path / "steps.csv").open() as f:
         assert len(f.readlines()) == 1 + 5 * 2 * 4
-    assert (tmp_path / "dynamics.csv").exists()
+    for name in ("table1a.csv", "table1b.csv"):
+        with (tmp_path / name).open() as f:
+            assert len(f.readlines()) == 1 + 5 * 2  # a row per predictor and split
+    assert (tmp_path / "dynamics.csv").exists() and (tmp_path / "rollout_errors.png").exists()
+    assert main(["evaluate", "--out", str(tmp_path)]) == 0
+    again = capsys.readouterr().out
+    assert "rollouts already evaluated are read from" in again
+    assert "rollout 0 / 0" in again and "volume (reference) 0 / 0" in again  # nothing recomputed
+    assert (tmp_path / "evaluation.md").read_text() == md
