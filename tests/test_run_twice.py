@@ -216,7 +216,10 @@ def test_evaluate_twice_writes_the_same_tables(tmp_path, capsys):
     argv += ["--steps", "1", "2"]
     assert cli(argv) == 0
     first = _files(tmp_path)
-    assert sorted(first) == ["dynamics.csv", "evaluation.md", "steps.csv"]
+    tables = [n for n in sorted(first) if not n.startswith("cache/")]
+    assert tables == ["dynamics.csv", "evaluation.md", "rollout_errors.png", "steps.csv",
+                      "table1a.csv", "table1b.csv"]  # fmt: skip
+    assert any(n.startswith("cache/") for n in first)  # the rollouts, read by the second run
     assert cli(argv) == 0
     again = _files(tmp_path)
     _no_temporary_files(tmp_path)
