@@ -868,6 +868,8 @@ def evaluate(
         settings = repr((dataset.manifest_hash, subject, steps, resolution, volume))
         digest = hashlib.sha256(f"{settings} {evaluation_version()}".encode()).hexdigest()[:16]
         folder = Path(cache) / digest
+    # each model's weights hashed once, not once per rollout
+    keys = [predictor_key(p) for p in predictors] if folder is not None else [None] * len(names)
     result = Evaluation()
     for split in splits:
         clips = [c for c in dataset.splits[split] if c.subject == subject]
@@ -890,8 +892,8 @@ def evaluate(
             where = folder / "true_surface" / job if folder is not None else None
             record = _cached(where, _true_dynamics, truth, min(need, n_steps), soft)
             dyn["true surface"].append(record["dynamics"])
-            for name, p in zip(names, predictors, strict=True):
-                where = folder / predictor_key(p) / job if folder is not None else None
+            for name, p, key in zip(names, predictors, keys, strict=True):
+                where = folder / key / job if folder is not None else None
                 record = _cached(where, _rollout_record, p, truth, reach, volume, resolution, soft)
                 dyn[name].append(record["dynamics"])
                 for k in reach:
