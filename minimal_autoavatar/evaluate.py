@@ -686,6 +686,7 @@ class _Truth:
         self.scan_h = scan_heights(dataset, subject, motion)
         self.offsets_true = dataset.oracle(subject, motion).dynamic_offsets[self.frames]
         self._h_true = self._true = self._fit = None
+        self._floor: dict[int, float] = {}
 
     @property
     def h_true(self) -> torch.Tensor:
@@ -714,9 +715,12 @@ class _Truth:
         return scan_points_near_body(self.seq.scan_points[frame].numpy(), self._fit[frame])
 
     def floor_mm(self, k: int) -> float:
-        with self.clock("scan distance"):
-            d = scan_to_mesh_distance(self.scan_points(k), self.true_surface(k), self.faces)
-        return 1e3 * float(d.mean())
+        """The noise floor at step k, measured once for all the predictors."""
+        if k not in self._floor:
+            with self.clock("scan distance"):
+                d = scan_to_mesh_distance(self.scan_points(k), self.true_surface(k), self.faces)
+            self._floor[k] = 1e3 * float(d.mean())
+        return self._floor[k]
 
     def probes(self, k: int) -> np.ndarray:
         """(Vb * S, 3) the cubes' points at step k, around the true surface's body vertices."""
