@@ -11,8 +11,9 @@ move (`evaluate.dynamics_stats`); and the seconds of every stage of the evaluati
 (`evaluate.STAGES`, the models' steps split into the network and the observer-point
 search).
 
-Writes benchmarks/results/evaluate.md (the tables, which README.md and
-benchmarks/RESULTS.md include), benchmarks/results/evaluate_stages.md (the seconds) and
+Writes benchmarks/results/evaluate.md (Table 1 (a) and (b), which README.md and
+benchmarks/RESULTS.md include), benchmarks/results/evaluate_dynamics.md (how the rollouts
+move, in RESULTS.md), benchmarks/results/evaluate_stages.md (the seconds) and
 benchmarks/results/evaluate.png (each metric against the rollout length); ``make evaluate``
 runs it and copies the tables into the documents. ``--max-rollouts N`` (per split) prints
 the same for a quick look and writes nothing.
@@ -75,13 +76,14 @@ def main(argv=None) -> int:
     model_module.signed_heights = _timed(model_module.signed_heights, search)
     t0, c0 = time.perf_counter(), time.process_time()
     result = evaluate_shipped(max_rollouts=args.max_rollouts, progress=True)
-    tables = result.tables()
+    tables, dynamics = result.tables(dynamics=False), result.dynamics_table()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     stages = stage_table(result.seconds, search, wall, cpu)
-    print(tables, stages, sep="\n")
+    print(tables, dynamics, stages, sep="\n")
     if args.max_rollouts is None:
         command = "python benchmarks/evaluate.py"
         results.write("evaluate", tables, command, wall, cpu)
+        results.write("evaluate_dynamics", dynamics, command, wall, cpu)
         results.write("evaluate_stages", stages, command, wall, cpu)
         print(f"wrote {result.plot(results.RESULTS / 'evaluate.png')}")
     return 0

@@ -373,13 +373,17 @@ class Evaluation:
             )
         return "\n".join(lines) + "\n"
 
-    def tables(self) -> str:
+    def dynamics_table(self) -> str:
+        """The dynamics table of `markdown` (its paragraph and rows) alone."""
+        return self.markdown().split("\n\n", 1)[1]
+
+    def tables(self, dynamics: bool = True) -> str:
         """The report's Markdown, laid out as the paper's Table 1: for (a) the scan distance
         and (b) the volume change, per split one row per predictor and one column per
         rollout length, "against the scan (against the true surface)", the lowest of a
         column against the scan in bold, then the paper's DFaust numbers of the predictors
         it has (`DFAUST`), the noise floor (the true surface against the scan) and the
-        rollouts averaged; then the dynamics table of `markdown`."""
+        rollouts averaged; then, with ``dynamics``, `dynamics_table`."""
         out = []
         for metric, (title, oracle, form, _) in _TABLES.items():
             rows = [r for r in self.steps if not math.isnan(r.get(metric, math.nan))]
@@ -389,8 +393,7 @@ class Evaluation:
             out += [f"**{title}**", ""]
             for split in dict.fromkeys(r["split"] for r in rows):
                 out += self._table(metric, oracle, floor, form, split, rows)
-        dynamics = self.markdown().split("\n\n", 1)[1]
-        return "\n".join(out) + "\n" + dynamics
+        return "\n".join(out) + ("\n" + self.dynamics_table() if dynamics else "")
 
     def _table(self, metric, oracle, floor, form, split, rows) -> list[str]:
         rows = [r for r in rows if r["split"] == split]
@@ -453,7 +456,8 @@ class Evaluation:
                 ax.set_xlabel("rollout steps")
                 ax.set_ylabel(_TABLES[metric][3])
                 ax.set_title(split)
-                ax.legend(fontsize=7)
+        handles, labels = axes[0, 0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8)
         path = Path(path)
         fig.savefig(path, dpi=110)
         plt.close(fig)

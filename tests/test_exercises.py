@@ -97,3 +97,23 @@ def test_crash_is_reported_with_the_case():
 
     with pytest.raises(ex.ExerciseFailed, match=r"raised RuntimeError on the case"):
         ex.check_quat_mul(crashes)
+
+
+@pytest.mark.parametrize("name", ["check_inside_fraction", "check_volume_change_error"])
+def test_the_cells_after_an_exercise_use_the_learners_function_only_once_it_is_right(
+    name, capsys
+):
+    check = getattr(ex, name)
+    solved, wrongs = CASES[name]
+
+    def stub(*args, **kwargs):
+        raise NotImplementedError("Exercise x.y: implement me")
+
+    assert ex.yours_or_reference(solved, check) is solved
+    assert "use your" in capsys.readouterr().out
+    assert ex.yours_or_reference(stub, check) is check.reference
+    assert "still a stub" in capsys.readouterr().out
+    assert ex.yours_or_reference(wrongs[0], check) is check.reference
+    assert "does not pass" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="no reference"):
+        ex.yours_or_reference(solved, ex.check_quat_mul)

@@ -5,17 +5,18 @@ cases and explains the first disagreement (see :mod:`._harness`). The checks of
 notebook NN live in ``nbNN.py``.
 """
 
-from . import nb00, nb01, nb02, nb03, nb04, nb05
-from ._harness import Case, ExerciseFailed, run_cases
+from . import nb00, nb01, nb02, nb03, nb04, nb05, nb06
+from ._harness import Case, ExerciseFailed, run_cases, yours_or_reference
 from .nb00 import *  # noqa: F403
 from .nb01 import *  # noqa: F403
 from .nb02 import *  # noqa: F403
 from .nb03 import *  # noqa: F403
 from .nb04 import *  # noqa: F403
 from .nb05 import *  # noqa: F403
+from .nb06 import *  # noqa: F403
 
 CHECKS: list[str] = [
-    name for module in (nb00, nb01, nb02, nb03, nb04, nb05) for name in module.__all__
+    name for module in (nb00, nb01, nb02, nb03, nb04, nb05, nb06) for name in module.__all__
 ]
 
 # Points of each exercise, by its number in the notebooks (``# EXERCISE 1.2: ...``): what
@@ -37,5 +38,7 @@ POINTS: dict[str, int] = {
     "4.2": 1,  # offsurface_loss
     "5.1": 2,  # rollout_step
     "5.2": 2,  # target_frames
+    "6.1": 2,  # inside_fraction
+    "6.2": 2,  # volume_change_error
 }
-__all__ = ["Case", "ExerciseFailed", "run_cases", "CHECKS", "POINTS", *CHECKS]
+__all__ = ["Case", "ExerciseFailed", "run_cases", "yours_or_reference", "CHECKS", "POINTS", *CHECKS]

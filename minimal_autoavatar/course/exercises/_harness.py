@@ -9,6 +9,8 @@ the stub ("Exercise 1.2: ...") is what the learner sees.
 
 from __future__ import annotations
 
+import contextlib
+import io
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -142,3 +144,25 @@ def _copy(x):
     if isinstance(x, dict):
         return {k: _copy(v) for k, v in x.items()}
     return x
+
+
+def yours_or_reference(func: Callable, check: Callable) -> Callable:
+    """``func`` once it passes ``check``, else the reference the check compares with
+    (``check.reference``), with a line that says so: the cells after an exercise run on the
+    learner's own function when it is right, and on the package's until then, never on a
+    wrong answer."""
+    reference = getattr(check, "reference", None)
+    if reference is None:
+        raise ValueError(f"{getattr(check, '__name__', check)} has no reference to fall back on.")
+    name = getattr(func, "__name__", repr(func))
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            check(func)
+    except NotImplementedError:
+        print(f"{name} is still a stub: the cells below use the reference until it passes.")
+        return reference
+    except ExerciseFailed:
+        print(f"{name} does not pass its check yet: the cells below use the reference.")
+        return reference
+    print(f"the cells below use your {name}.")
+    return func
