@@ -1,13 +1,17 @@
 """The repository's own rules: dependency lists in sync, notebooks without outputs,
-fast mode read in one place, CI running the README's command."""
+fast mode read in one place, CI running the README's command, a build without warnings."""
 
 from __future__ import annotations
 
 import re
+import shutil
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
 import nbformat
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 # pip name -> conda-forge name, where they differ
@@ -130,3 +134,36 @@ def test_browser_test_is_left_out_of_make_test():
     assert "playwright" in " ".join(meta["project"]["optional-dependencies"]["browser"])
     make = (ROOT / "Makefile").read_text()
     assert re.search(r"pytest -m browser .*\n?.*tests/test_lab_browser\.py", make)
+
+
+# what a build of the package does not read (and what the repository's own runs leave behind)
+_NOT_BUILT = ("notebooks", "tests", "benchmarks", "data", "runs", "outputs", "grades", "learner")
+
+
+@pytest.mark.slow
+def test_the_package_builds_without_a_warning_and_installs(tmp_path):
+    """The build backend, in a fresh virtual environment with its own build requirements,
+    with every warning an error: the next deprecation of the backend (as that of a licence
+    written as a TOML table, refused from 2027-02-18) fails here, not in a class's install."""
+    src, venv, dist = tmp_path / "src", tmp_path / "venv", tmp_path / "dist"
+    shutil.copytree(
+        ROOT, src,
+        ignore=shutil.ignore_patterns(".*", "build", "*.egg-info", "__pycache__", *_NOT_BUILT),
+    )  # fmt: skip
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    python = str(venv / "bin" / "python")
+    requires = tomllib.loads((ROOT / "pyproject.toml").read_text())["build-system"]["requires"]
+    subprocess.run([python, "-m", "pip", "install", "-q", *requires], check=True)
+    build = f"from setuptools import build_meta as b; print(b.build_wheel({str(dist)!r}))"
+    run = subprocess.run(
+        [python, "-W", "error", "-c", build], cwd=src, capture_output=True, text=True
+    )
+    assert run.returncode == 0, f"the build warned or failed:\n{run.stdout}\n{run.stderr}"
+    (wheel,) = dist.glob("*.whl")
+    subprocess.run([python, "-m", "pip", "install", "-q", "--no-deps", str(wheel)], check=True)
+    meta = subprocess.run(
+        [python, "-c", "from importlib.metadata import metadata as m; "
+         "print(m('minimal-autoavatar')['License-Expression'])"],
+        capture_output=True, text=True, check=True, cwd=tmp_path,
+    )  # fmt: skip
+    assert meta.stdout.strip() == "MIT"
