@@ -193,9 +193,9 @@ def evaluate_command(
     t0 = time.perf_counter()
     ds = Dataset("tutorial", data_root)
     fast = fast_mode()
-    steps = tuple(steps) if steps else (1, 2, 4, 8) if fast else STEPS
+    steps = tuple(steps) if steps else (1, 2, 4) if fast else STEPS
     resolution = resolution or (64 if fast else 128)
-    max_rollouts = max_rollouts or (2 if fast else None)
+    max_rollouts = max_rollouts or (1 if fast else None)
     print(
         f"evaluating {', '.join(SHIPPED_NAMES)}, Template and Hold, meshes at {resolution}^3"
         + (f", at most {max_rollouts} rollouts per split (fast mode)" if fast else "")
@@ -356,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         nargs="+",
         default=None,
-        help="rollout lengths (default: 1 2 4 8 16 30; in fast mode 1 2 4 8)",
+        help="rollout lengths (default: 1 2 4 8 16 30; in fast mode 1 2 4)",
     )
     v.add_argument(
         "--cache", type=Path, default=None,

@@ -34,7 +34,7 @@ def test_evaluate_command_in_fast_mode(tmp_path, monkeypatch, capsys):
     # a row per table and split, and one per split in the dynamics table
     assert md.count("| Ours |") == 2 * 2 + 2 and md.count("| Ours | interpolation |") == 1
     with (tmp_path / "steps.csv").open() as f:
-        assert len(f.readlines()) == 1 + 5 * 2 * 4
+        assert len(f.readlines()) == 1 + 5 * 2 * 3  # 5 predictors, 2 splits, 3 lengths
     for name in ("table1a.csv", "table1b.csv"):
         with (tmp_path / name).open() as f:
             assert len(f.readlines()) == 1 + 5 * 2  # a row per predictor and split
