@@ -7,8 +7,9 @@ import math
 
 import torch
 
+from data_synth.skeleton import PARENTS
 from geometry3d import quat_conjugate, quat_mul, quat_normalize
-from minimal_autoavatar.encoding import G_ALPHA, G_BETA, g_transform, pose_derivatives
+from minimal_autoavatar.encoding import joint_association_matrix, pose_derivatives
 from minimal_autoavatar.uv import barycentric
 
 
@@ -32,28 +33,62 @@ def _dp_wrong_axis(q):  # differences along the joints (dim -2) instead of the f
     return quat_normalize(quat_mul(q[..., 1:, :], quat_conjugate(q[..., :-1, :])))
 
 
-def _g_reference(x, alpha=G_ALPHA, beta=G_BETA):
-    return g_transform(x, alpha, beta)
+def _w_from_edges(parents, pairs, dtype=torch.float32, diagonal=True):
+    J = len(parents)
+    W = torch.eye(J, dtype=dtype) if diagonal else torch.zeros(J, J, dtype=dtype)
+    for n, m in pairs:
+        W[n, m] = 1
+    return W
 
 
-def _g_no_plus_one(x, alpha=G_ALPHA, beta=G_BETA):  # ln(alpha |x|): -inf at 0
-    return torch.sign(x) * torch.log(alpha * x.abs()) * beta
+def _bones(parents):  # (child, parent) of every bone
+    return [(j, p) for j, p in enumerate(parents) if p >= 0]
 
 
-def _g_log10(x, alpha=G_ALPHA, beta=G_BETA):
-    return torch.sign(x) * torch.log10(alpha * x.abs() + 1) * beta
+def _w_parent_only(parents):  # W[j, p] only: not symmetric, a parent misses its children
+    return _w_from_edges(parents, _bones(parents))
 
 
-def _g_no_sign(x, alpha=G_ALPHA, beta=G_BETA):  # loses the direction of the change
-    return torch.log1p(alpha * x.abs()) * beta
+def _w_children_only(parents):  # W[p, j] only: the parents indexed the other way
+    return _w_from_edges(parents, [(p, j) for j, p in _bones(parents)])
 
 
-def _g_alpha_outside(x, alpha=G_ALPHA, beta=G_BETA):  # ln(|x| + 1) alpha beta
-    return torch.sign(x) * torch.log1p(x.abs()) * alpha * beta
+def _w_no_diagonal(parents):  # the adjacency of the tree, a joint not in its own 1-ring
+    bones = _bones(parents)
+    return _w_from_edges(parents, bones + [(p, j) for j, p in bones], diagonal=False)
 
 
-def _g_fixed_constants(x, alpha=G_ALPHA, beta=G_BETA):  # ignores the arguments
-    return torch.sign(x) * torch.log1p(1000.0 * x.abs()) * 0.25
+def _w_two_ring(parents):  # grandparents and grandchildren too
+    bones = _bones(parents)
+    up = [(j, parents[p]) for j, p in bones if parents[p] >= 0]
+    pairs = bones + up
+    return _w_from_edges(parents, pairs + [(m, n) for n, m in pairs])
+
+
+def _w_root_wraps(parents):  # -1 taken as an index: the root joined to the last joint
+    return _w_from_edges(parents, [(j, p) for j, p in enumerate(parents)] +
+                         [(p, j) for j, p in enumerate(parents)])  # fmt: skip
+
+
+def _w_root_is_joint_0(parents):  # loops from joint 1, as if joint 0 were always the root
+    pairs = [(j, parents[j]) for j in range(1, len(parents))]
+    return _w_from_edges(parents, pairs + [(m, n) for n, m in pairs])
+
+
+def _w_real_skeleton(parents):  # ignores its argument: the notebook's PARENTS
+    return joint_association_matrix(PARENTS)
+
+
+def _w_float64(parents):  # right values, but float64 (torch.eye(J, dtype=torch.float64))
+    return joint_association_matrix(parents).double()
+
+
+def _w_int(parents):  # right values, but integers
+    return joint_association_matrix(parents).long()
+
+
+def _w_bool(parents):  # right values, but a mask
+    return joint_association_matrix(parents).bool()
 
 
 def _splat_reference(uv_tri, feats, points):
@@ -108,9 +143,10 @@ CASES = {
         pose_derivatives,
         [_dp_swapped, _dp_no_conjugate, _dp_backwards, _dp_unnormalised, _dp_wrong_axis],
     ),
-    "check_g_transform": (
-        _g_reference,
-        [_g_no_plus_one, _g_log10, _g_no_sign, _g_alpha_outside, _g_fixed_constants],
+    "check_joint_association_matrix": (
+        joint_association_matrix,
+        [_w_parent_only, _w_children_only, _w_no_diagonal, _w_two_ring, _w_root_wraps,
+         _w_root_is_joint_0, _w_real_skeleton, _w_float64, _w_int, _w_bool],
     ),
     "check_splat_face": (
         _splat_reference,

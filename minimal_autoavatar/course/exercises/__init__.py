@@ -30,7 +30,7 @@ POINTS: dict[str, int] = {
     "1.1": 1,  # secant_step
     "1.2": 3,  # bracket_first_crossing
     "2.1": 2,  # pose_derivative
-    "2.2": 1,  # g_transform
+    "2.2": 2,  # joint_association_matrix
     "2.3": 3,  # splat_face
     "3.1": 3,  # neighbour_features
     "3.2": 2,  # weighted_pooling

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import torch
 
+from data_synth.skeleton import PARENTS
 from geometry3d import quat_from_axis_angle
-from minimal_autoavatar.encoding import G_ALPHA, G_BETA, g_transform, pose_derivatives
+from minimal_autoavatar.encoding import joint_association_matrix, pose_derivatives
 from minimal_autoavatar.uv import barycentric
 
-from ._harness import Case, run_cases
+from ._harness import Case, ExerciseFailed, run_cases
 
-__all__ = ["check_pose_derivative", "check_g_transform", "check_splat_face"]
+__all__ = ["check_pose_derivative", "check_joint_association_matrix", "check_splat_face"]
 
 
 def _rotations(*shape: int, seed: int, scale: float = 1.0) -> torch.Tensor:
@@ -58,29 +59,56 @@ def check_pose_derivative(func) -> None:
     )
 
 
-def check_g_transform(func) -> None:
-    """Exercise 2.2: g(x) = sign(x) ln(alpha |x| + 1) beta, elementwise (Sec. 3.2)."""
-    mm = torch.tensor([-5e-3, -1e-3, -1e-4, 1e-4, 1e-3, 5e-3], dtype=torch.float64)
-    g = torch.Generator().manual_seed(5)
-    cases = [
-        Case("x = 0 (no height change)", (torch.zeros(3, dtype=torch.float64),)),
-        Case("millimetre changes, both signs", (mm,)),
-        Case("tiny changes, 1 micrometre", (torch.tensor([1e-6, -1e-6], dtype=torch.float64),)),
-        Case("centimetre changes of a (T-1, M) = (2, 50) map",
-             (0.02 * torch.randn(2, 50, generator=g, dtype=torch.float64),)),
-        Case("all negative", (-torch.rand(7, generator=g, dtype=torch.float64) * 0.03,)),
-        Case("other constants alpha = 10, beta = 2", (mm,), dict(alpha=10.0, beta=2.0)),
-    ]  # fmt: skip
-    run_cases(
-        "Exercise 2.2 (g_transform)",
-        func,
-        lambda x, alpha=G_ALPHA, beta=G_BETA: g_transform(x, alpha, beta),
-        cases,
-        atol=1e-12,
-        rtol=1e-9,
-        hint="g is odd: take ln(alpha |x| + 1) (torch.log1p(alpha * x.abs()), natural "
-        "log) times beta, then give it the sign of x.",
+def _random_tree(n: int, seed: int) -> list[int]:
+    """The parents of a random tree of n joints whose labels are shuffled, so that the root
+    is not joint 0 and a parent may come after its child."""
+    g = torch.Generator().manual_seed(seed)
+    order = torch.randperm(n, generator=g).tolist()  # order[k]: the label of the k-th joint
+    parents = [-1] * n
+    for k in range(1, n):
+        parents[order[k]] = order[int(torch.randint(k, (1,), generator=g))]
+    return parents
+
+
+def check_joint_association_matrix(func) -> None:
+    """Exercise 2.2: the J x J association matrix W of Eq. (2) from the parents of the
+    kinematic tree, W[n, m] = 1 where joint n is in the 1-ring of joint m, float32."""
+    exercise = "Exercise 2.2 (joint_association_matrix)"
+    hint = (
+        "start from torch.eye(J) (every joint is in its own 1-ring, float32), then for each "
+        "joint j with a parent p = parents[j] != -1 set W[j, p] and W[p, j] to 1: a child is "
+        "in its parent's 1-ring and the parent in its child's. The root's -1 is not a joint."
     )
+    cases = [
+        Case("the real skeleton, 24 joints (PARENTS)", (list(PARENTS),)),
+        Case("a chain of 5 joints, 0 - 1 - 2 - 3 - 4", ([-1, 0, 1, 2, 3],)),
+        Case("a star: joint 0 with 4 children", ([-1, 0, 0, 0, 0],)),
+        Case("a root that is not joint 0 (joint 1), and joint 0 a child of joint 3",
+             ([3, -1, 1, 1, 0, 4],)),
+        Case("a single joint", ([-1],)),
+        Case("two joints, the root last", ([1, -1],)),
+        Case("a random tree of 12 joints, shuffled labels", (_random_tree(12, seed=7),)),
+    ]  # fmt: skip
+    # the harness compares values only; notebook 02 multiplies W with the float32 skinning
+    # weights (template.weights @ W.T), so the type is checked first
+    got = None
+    try:
+        got = func(*cases[0].args)
+    except NotImplementedError:
+        raise
+    except Exception:  # run_cases reports it, with its case
+        pass
+    if got is not None and not (isinstance(got, torch.Tensor) and got.dtype == torch.float32):
+        kind = f"a {got.dtype} tensor" if isinstance(got, torch.Tensor) else type(got).__name__
+        raise ExerciseFailed(
+            f"{exercise}: wrong answer on the case '{cases[0].name}': expected a float32 "
+            f"tensor (the dtype of the skinning weights W multiplies), got {kind}.\n"
+            f"  hint: {hint}"
+        )
+    run_cases(exercise, func, joint_association_matrix, cases, atol=0.0, rtol=0.0, hint=hint)
+
+
+check_joint_association_matrix.reference = joint_association_matrix  # `yours_or_reference`
 
 
 def _splat_face(uv_tri: torch.Tensor, feats: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
