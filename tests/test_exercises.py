@@ -100,7 +100,14 @@ def test_crash_is_reported_with_the_case():
 
 
 @pytest.mark.parametrize(
-    "name", ["check_joint_association_matrix", "check_inside_fraction", "check_volume_change_error"]
+    "name",
+    [
+        "check_joint_association_matrix",
+        "check_sdf_and_gradient",
+        "check_igr_terms",
+        "check_inside_fraction",
+        "check_volume_change_error",
+    ],
 )
 def test_the_cells_after_an_exercise_use_the_learners_function_only_once_it_is_right(name, capsys):
     check = getattr(ex, name)

@@ -166,9 +166,12 @@ def test_grading_a_generated_class(tmp_path, monkeypatch):
         (n, e) for n in ("solved", "solved_py", "mallory") for e in ("4.1", "4.2")
     }
     summary = (tmp_path / "grades" / "class.md").read_text()
-    assert "| solved | 2 / 2 |" in summary and "| 4.1 | the Eikonal loss | 1 | 3 of " in summary
+    full = POINTS["4.1"] + POINTS["4.2"]
+    assert f"| solved | {full} / {full} |" in summary
+    title = "the SDF and its gradient, kept in the graph"
+    assert f"| 4.1 | {title} | {POINTS['4.1']} | 3 of " in summary
     mine = (tmp_path / "grades" / "learners" / "wrong_1.md").read_text()
-    assert mine.startswith("# wrong_1: 0 / 2 points") and "hint:" in mine
+    assert mine.startswith(f"# wrong_1: 0 / {full} points") and "hint:" in mine
 
 
 def _solution_lines() -> list[str]:
@@ -220,7 +223,7 @@ def test_editions_hold_what_a_class_needs_and_learners_get_no_solution(tmp_path)
         assert top + "notebooks/INSTRUCTORS.md" in z.namelist()
         nb = nbformat.reads(z.read(top + f"notebooks/{NOTEBOOKS[4].name}"), as_version=4)
         source = "\n".join(c.source for c in nb.cells)
-        assert "return ((grad.norm(dim=-1) - 1.0) ** 2).mean()" in source
+        assert '"L_igr": ((grad[..., n_s:, :].norm(dim=-1) - 1.0) ** 2).mean(),' in source
         assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")
 
 

@@ -34,8 +34,8 @@ POINTS: dict[str, int] = {
     "2.3": 3,  # splat_face
     "3.1": 3,  # neighbour_features
     "3.2": 2,  # weighted_pooling
-    "4.1": 1,  # eikonal_loss
-    "4.2": 1,  # offsurface_loss
+    "4.1": 2,  # sdf_and_gradient
+    "4.2": 3,  # igr_terms
     "5.1": 2,  # rollout_step
     "5.2": 2,  # target_frames
     "6.1": 2,  # inside_fraction
