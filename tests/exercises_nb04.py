@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 
 from minimal_autoavatar import losses
+from minimal_autoavatar.course.exercises import check_igr_terms
 
 
 def _solved_sdf_and_gradient(sdf_fn, points):
@@ -61,16 +62,8 @@ def _normalised(sdf_fn, points):  # unit gradients: L_igr would always be 0
     return values, grad / grad.norm(dim=-1, keepdim=True)
 
 
-def _solved_igr_terms(values, grad, samples, weights=(1.0, 1.0, 1.0, 0.1), gamma=50.0):
-    n_s, n_n = samples.surface.shape[-2], samples.near.shape[-2]
-    terms = {
-        "L_s": losses.surface_loss(values[..., :n_s]),
-        "L_n": losses.normal_loss(grad[..., :n_s, :], samples.normals),
-        "L_igr": losses.eikonal_loss(grad[..., n_s:, :]),
-        "L_o": losses.offsurface_loss(values[..., n_s + n_n :], gamma),
-    }
-    terms["total"] = sum(w * t for w, t in zip(weights, terms.values(), strict=True))
-    return terms
+# the solution: the check's own reference (the terms of `losses` on the sets' slices)
+_solved_igr_terms = check_igr_terms.reference
 
 
 def _with(name, **change):
