@@ -10,9 +10,10 @@
 # and one for maintainers:
 #   make model      train the tutorial config and write the shipped model
 #   make baselines  the same for the two pose-only models of Table 1 (Pose, Pose+dPose)
-#   make evaluate   every shipped model beside Template and Hold, both metrics of Table 1:
-#                   benchmarks/results/evaluate.md (copied into README.md and
-#                   benchmarks/RESULTS.md), evaluate_stages.md (where the time goes), evaluate.png
+#   make evaluate   every shipped model beside Template and Hold, both metrics of Table 1, the
+#                   rollouts on all cores: benchmarks/results/evaluate.md (Table 1 (a), copied
+#                   into README.md and benchmarks/RESULTS.md), evaluate_volume.md (b),
+#                   evaluate_dynamics.md, evaluate_stages.md (where the time goes), evaluate.png
 # model and baselines are safe to repeat: a finished run says so and is kept, an interrupted
 # one resumes, and an export already made from the same checkpoint is kept; RESTART=1 trains
 # from scratch (and so exports again), e.g. make model RESTART=1.

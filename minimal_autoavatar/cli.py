@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -180,13 +181,14 @@ def evaluate_command(
     data_root: Path | None = None,
     steps: list[int] | None = None,
     cache: Path | None = None,
+    jobs: int = 1,
 ) -> int:
     from data_synth.dataset import Dataset
 
     from .evaluate import STEPS
     from .pretrained import SHIPPED_NAMES, evaluate_shipped
 
-    checked = [("--resolution", resolution), ("--max-rollouts", max_rollouts)]
+    checked = [("--resolution", resolution), ("--max-rollouts", max_rollouts), ("--jobs", jobs)]
     for option, value in checked + [("--steps", k) for k in steps or ()]:
         if value is not None and value < 1:
             raise UsageError(f"{option} must be at least 1, got {value}.")
@@ -201,7 +203,9 @@ def evaluate_command(
         + (f", at most {max_rollouts} rollouts per split (fast mode)" if fast else "")
         + (f"; rollouts already evaluated are read from {cache}" if cache else "")
     )
-    result = evaluate_shipped(ds, steps, resolution, max_rollouts, progress=True, cache=cache)
+    result = evaluate_shipped(
+        ds, steps, resolution, max_rollouts, progress=True, cache=cache, jobs=jobs
+    )
     print(result.tables())
     print(
         "seconds (wall / CPU): "
@@ -364,6 +368,10 @@ def main(argv: list[str] | None = None) -> int:
         "changed (default: OUT/cache)",
     )  # fmt: skip
     v.add_argument("--no-cache", action="store_true", help="evaluate everything again")
+    v.add_argument(
+        "--jobs", type=int, default=os.cpu_count() or 1,
+        help="rollouts evaluated at once, each in its own process (default: the cores)",
+    )  # fmt: skip
     for p in (d, h, t, r, e, v):
         p.add_argument(
             "--data-root", "--root", dest="data_root", type=Path, default=None,
@@ -412,6 +420,7 @@ def _run(args) -> int:
     if args.command == "evaluate":
         cache = None if args.no_cache else args.cache or args.out / "cache"
         return evaluate_command(
-            args.out, args.resolution, args.max_rollouts, args.data_root, args.steps, cache
-        )
+            args.out, args.resolution, args.max_rollouts, args.data_root, args.steps, cache,
+            args.jobs,
+        )  # fmt: skip
     return export_command(args.checkpoint, args.out, args.data_root, args.force)

@@ -54,13 +54,14 @@ import math
 import os
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from data_synth.body import pose_template
+from minimal_autoavatar import model as model_module
 from minimal_autoavatar.encoding import fill_missing_heights, missing_heights
 from minimal_autoavatar.metrics import (
     cube_offsets,
@@ -377,15 +378,20 @@ class Evaluation:
         """The dynamics table of `markdown` (its paragraph and rows) alone."""
         return self.markdown().split("\n\n", 1)[1]
 
-    def tables(self, dynamics: bool = True) -> str:
+    def tables(self, dynamics: bool = True, metrics=tuple(_TABLES)) -> str:
         """The report's Markdown, laid out as the paper's Table 1: for (a) the scan distance
-        and (b) the volume change, per split one row per predictor and one column per
-        rollout length, "against the scan (against the true surface)", the lowest of a
-        column against the scan in bold, then the paper's DFaust numbers of the predictors
-        it has (`DFAUST`), the noise floor (the true surface against the scan) and the
-        rollouts averaged; then, with ``dynamics``, `dynamics_table`."""
+        and (b) the volume change (``metrics``: "scan_mm", "volume_scan" or both), per split
+        one row per predictor and one column per rollout length, "against the scan (against
+        the true surface)", the lowest of a column against the scan in bold, then the
+        paper's DFaust numbers of the predictors it has (`DFAUST`), the noise floor (the
+        true surface against the scan) and the rollouts averaged; then, with ``dynamics``,
+        `dynamics_table`."""
+        unknown = set(metrics) - set(_TABLES)
+        if unknown:
+            raise ValueError(f"metrics must be among {list(_TABLES)}, got {sorted(unknown)}.")
         out = []
-        for metric, (title, oracle, form, _) in _TABLES.items():
+        for metric in metrics:
+            title, oracle, form, _ = _TABLES[metric]
             rows = [r for r in self.steps if not math.isnan(r.get(metric, math.nan))]
             if not rows:
                 continue
@@ -515,7 +521,8 @@ def _fmt(form: str, x) -> str:
 # --------------------------------------------------------------------------- the protocol
 
 STAGES = (
-    "rollout",  # the models' steps: encoder, decoder and the observer-point search
+    "rollout",  # the learned models' steps: the encoder and the decoder
+    "heights search",  # their observer-point search (`observer.signed_heights`)
     "meshing",  # marching cubes on the predicted SDF (`rollout.predicted_mesh`)
     "scan distance",  # scan to predicted and true surface (`metrics.scan_to_mesh_distance`)
     "truth heights",  # the heights on the true surface (`true_heights`)
@@ -834,6 +841,103 @@ def _cached(path: Path | None, compute, *args) -> dict:
     return record
 
 
+@dataclass
+class _Context:
+    """What every rollout of one `evaluate` call shares: the predictors and their cache
+    keys, the body's vertices, soft regions and cubes, and the settings."""
+
+    dataset: object
+    subject: str
+    predictors: list
+    names: list[str]
+    keys: list
+    body: torch.Tensor
+    soft: torch.Tensor
+    offsets: np.ndarray
+    need: int
+    volume: bool
+    resolution: int | None
+    folder: Path | None
+    memo: dict = field(default_factory=dict)
+
+    def paths(self, job: str) -> list[Path | None]:
+        """The cache files of one rollout: the true surface's, then each predictor's."""
+        if self.folder is None:
+            return [None] * (1 + len(self.names))
+        return [self.folder / key / job for key in ("true_surface", *self.keys)]
+
+
+def _evaluate_rollout(ctx: _Context, motion: str, start: int, n_steps: int, reach) -> tuple:
+    """One rollout, every predictor: (true surface's record, [each predictor's record],
+    {stage: [wall, CPU]} of what it computed)."""
+    clock = _Clock()
+    truth = _Truth(ctx.dataset, ctx.subject, motion, start, n_steps, ctx.body.numpy(),
+                   ctx.offsets, clock, ctx.folder, ctx.memo)  # fmt: skip
+    paths = ctx.paths(f"{motion}-{start}-{n_steps}.json")
+    with _search_charged(clock):
+        true = _cached(paths[0], _true_dynamics, truth, min(ctx.need, n_steps), ctx.soft)
+        records = [
+            _cached(path, _rollout_record, p, truth, reach, ctx.volume, ctx.resolution, ctx.soft)
+            for p, path in zip(ctx.predictors, paths[1:], strict=True)
+        ]
+    return true, records, clock.seconds
+
+
+_WORKER: _Context | None = None  # a worker process's context (`_start_worker`)
+
+
+def _start_worker(state: dict, threads: int) -> None:
+    """A worker of `evaluate`'s pool: its own dataset (opened, not pickled) and context."""
+    global _WORKER
+    from data_synth.dataset import Dataset
+
+    torch.set_num_threads(threads)
+    preset, root = state.pop("dataset")
+    state["predictors"] = [_restored(p) for p in state["predictors"]]
+    dataset = Dataset(preset, root, build_if_needed=False, check_hashes=False)
+    _WORKER = _Context(dataset=dataset, **state)
+
+
+def _portable(predictor):
+    """A predictor as a worker process can receive it: a `Reference` as it is, a learned
+    model as (config, template, weights), since weight-normalised modules do not pickle."""
+    if isinstance(predictor, Reference):
+        return predictor
+    state = {k: v.detach().cpu() for k, v in predictor.state_dict().items()}
+    return predictor.config, predictor.template, state
+
+
+def _restored(portable):
+    """The predictor `_portable` made portable, in eval mode on the CPU."""
+    if isinstance(portable, Reference):
+        return portable
+    config, template, state = portable
+    model = AutoAvatar(config, template)
+    model.load_state_dict(state)
+    return model.eval()
+
+
+def _worker_rollout(*job) -> tuple:
+    return _evaluate_rollout(_WORKER, *job)
+
+
+@contextmanager
+def _search_charged(clock: _Clock):
+    """While open, the learned models' observer-point search (`model.signed_heights`)
+    charges ``clock``'s "heights search" stage, so the rollout code knows nothing of timing."""
+    original = model_module.signed_heights
+
+    def timed(*args, **kwargs):
+        with clock("heights search"):
+            return original(*args, **kwargs)
+
+    model_module.signed_heights = timed
+    try:
+        yield
+    finally:
+        model_module.signed_heights = original
+
+
 def evaluate(
     predictors,
     dataset,
@@ -846,6 +950,7 @@ def evaluate(
     progress: bool = False,
     volume: bool = True,
     cache: str | Path | None = None,
+    jobs: int = 1,
 ) -> Evaluation:
     """All ``predictors`` on the same rollouts of ``subject``'s evaluation clips.
 
@@ -858,7 +963,10 @@ def evaluate(
     max_rollouts: per split, for a quick check. cache: a folder where each predictor's
     record of each rollout is kept, keyed by `predictor_key`, `evaluation_version`, the
     dataset and these arguments: a second call computes only what is missing (a model that
-    changed, a run that was interrupted). Returns an `Evaluation`, its ``seconds`` by stage.
+    changed, a run that was interrupted). jobs: rollouts evaluated at once, each in its own
+    process with 1/jobs of the torch threads (the results do not depend on it beyond float
+    rounding; 1: all in this process). Returns an `Evaluation`, its ``seconds`` by stage
+    summed over the processes.
     """
     names = [predictor_name(p) for p in predictors]
     if len(set(names)) != len(names):
@@ -866,45 +974,49 @@ def evaluate(
     steps = tuple(sorted(steps))
     if not steps or steps[0] < 1:
         raise ValueError(f"steps must be positive rollout lengths, got {steps}.")
+    if not (isinstance(jobs, int) and jobs >= 1):
+        raise ValueError(f"jobs must be a whole number of processes >= 1, got {jobs!r}.")
     tpl = dataset.template(subject)
     body = ~tpl.part_mask(*FROZEN_PARTS)
     soft = (tpl.soft_regions.max(1).values > 0.5) & body
-    offsets = cube_offsets(tpl.num_verts)[body.numpy()]
     need = min(DYNAMICS_STEPS, steps[-1])
-    clock, folder, memo = _Clock(), None, {}
+    folder = None
     if cache is not None:
         settings = repr((dataset.manifest_hash, subject, steps, resolution, volume))
         digest = hashlib.sha256(f"{settings} {evaluation_version()}".encode()).hexdigest()[:16]
         folder = Path(cache) / digest
-    # each model's weights hashed once, not once per rollout
-    keys = [predictor_key(p) for p in predictors] if folder is not None else [None] * len(names)
-    result = Evaluation()
+    ctx = _Context(
+        dataset, subject, list(predictors), names,
+        # each model's weights hashed once, not once per rollout
+        [predictor_key(p) for p in predictors] if folder is not None else [None] * len(names),
+        body, soft, cube_offsets(tpl.num_verts)[body.numpy()], need, volume, resolution, folder,
+    )  # fmt: skip
+    rollouts = []  # (split, motion, start, n_steps, reach)
     for split in splits:
         clips = [c for c in dataset.splits[split] if c.subject == subject]
-        jobs = [(c, a) for c in clips for a in rollout_starts(c.start, c.stop, need, every)]
-        jobs = jobs[:max_rollouts] if max_rollouts is not None else jobs
-        if not jobs:
+        starts = [(c, a) for c in clips for a in rollout_starts(c.start, c.stop, need, every)]
+        starts = starts[:max_rollouts] if max_rollouts is not None else starts
+        if not starts:
             raise ValueError(f"no rollout of {need} steps fits in the {split} clips of {subject}.")
+        for clip, a in starts:
+            n_steps = min(steps[-1], clip.stop - a)
+            rollouts.append((split, clip.motion, a, n_steps, [k for k in steps if k <= n_steps]))
+    done = _run_rollouts(ctx, rollouts, jobs, progress)
+    seconds = {s: [0.0, 0.0] for s in STAGES}
+    result = Evaluation()
+    for split in splits:
         acc = {(n, k): [] for n in names for k in steps}
         dyn = {n: [] for n in [*names, "true surface"]}
-        if progress:
-            from tqdm.auto import tqdm
-
-            jobs = tqdm(jobs, desc=f"{split} rollouts")
-        for clip, a in jobs:
-            n_steps = min(steps[-1], clip.stop - a)
-            reach = [k for k in steps if k <= n_steps]
-            truth = _Truth(dataset, subject, clip.motion, a, n_steps, body.numpy(), offsets,
-                           clock, folder, memo)  # fmt: skip
-            job = f"{clip.motion}-{a}-{n_steps}.json"
-            where = folder / "true_surface" / job if folder is not None else None
-            record = _cached(where, _true_dynamics, truth, min(need, n_steps), soft)
-            dyn["true surface"].append(record["dynamics"])
-            for name, p, key in zip(names, predictors, keys, strict=True):
-                where = folder / key / job if folder is not None else None
-                record = _cached(where, _rollout_record, p, truth, reach, volume, resolution, soft)
+        for job, (true, records, spent) in zip(rollouts, done, strict=True):
+            if job[0] != split:
+                continue
+            for s, (w, c) in spent.items():
+                seconds[s][0] += w
+                seconds[s][1] += c
+            dyn["true surface"].append(true["dynamics"])
+            for name, record in zip(names, records, strict=True):
                 dyn[name].append(record["dynamics"])
-                for k in reach:
+                for k in job[4]:
                     acc[name, k].append(record["rows"][k])
         for name in names:
             for k in steps:
@@ -919,5 +1031,45 @@ def evaluate(
                 {"predictor": name, "split": split, "n": len(rows)}
                 | {m: _nanmean([r[m] for r in rows]) for m in rows[0]}
             )
-    result.seconds = {s: tuple(v) for s, v in clock.seconds.items()}
+    result.seconds = {s: tuple(v) for s, v in seconds.items()}
     return result
+
+
+def _run_rollouts(ctx: _Context, rollouts: list, jobs: int, progress: bool) -> list:
+    """`_evaluate_rollout` of each rollout, in order: those already cached (or all, with
+    jobs = 1) in this process, the others spread over ``jobs`` worker processes."""
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(rollouts), desc="rollouts")
+    done: list = [None] * len(rollouts)
+    todo = []
+    for i, (_, motion, a, n_steps, reach) in enumerate(rollouts):
+        paths = ctx.paths(f"{motion}-{a}-{n_steps}.json")
+        if jobs == 1 or all(p is not None and p.exists() for p in paths):
+            done[i] = _evaluate_rollout(ctx, motion, a, n_steps, reach)
+            if bar is not None:
+                bar.update()
+        else:
+            todo.append(i)
+    if todo:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        state = {f.name: getattr(ctx, f.name) for f in fields(_Context) if f.name != "memo"}
+        state["dataset"] = (ctx.dataset.preset, ctx.dataset.root)  # opened by each worker
+        state["predictors"] = [_portable(p) for p in ctx.predictors]
+        threads = max(1, torch.get_num_threads() // jobs)
+        with ProcessPoolExecutor(
+            min(jobs, len(todo)), multiprocessing.get_context("spawn"),
+            initializer=_start_worker, initargs=(state, threads),
+        ) as pool:  # fmt: skip
+            futures = {pool.submit(_worker_rollout, *rollouts[i][1:]): i for i in todo}
+            for future in as_completed(futures):
+                done[futures[future]] = future.result()
+                if bar is not None:
+                    bar.update()
+    if bar is not None:
+        bar.close()
+    return done

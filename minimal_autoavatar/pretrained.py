@@ -179,10 +179,11 @@ def evaluate_shipped(
     max_rollouts: int | None = None,
     progress: bool = False,
     cache=None,
+    jobs: int = 1,
 ) -> Evaluation:
     """Table 1 on the tutorial data: Template, Hold and every shipped model (the full one
     last) on the same rollouts of both splits, both metrics (`evaluate.evaluate`, its
-    arguments)."""
+    arguments; ``jobs`` rollouts at once)."""
     from data_synth.dataset import Dataset
 
     dataset = dataset or Dataset("tutorial")
@@ -193,5 +194,5 @@ def evaluate_shipped(
     predictors = [Reference("template", tpl), Reference("hold", tpl), *models[::-1]]
     return evaluate(
         predictors, dataset, subject, steps=steps, resolution=resolution,
-        max_rollouts=max_rollouts, progress=progress, cache=cache,
+        max_rollouts=max_rollouts, progress=progress, cache=cache, jobs=jobs,
     )  # fmt: skip

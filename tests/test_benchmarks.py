@@ -285,23 +285,22 @@ def test_template_prior_benchmark_measures_every_mesh(tiny_model, tiny_dataset):
         script.prior_distances(without, tiny_dataset, "B", resolution=32)
 
 
-def test_evaluation_stages_add_up_and_split_the_rollout():
-    """benchmarks/evaluate.py's breakdown: every stage of `evaluate.STAGES`, the models'
-    steps split into the network and the observer-point search, the rest what no stage
-    claims, the rows summing to the whole run."""
+def test_evaluation_stages_add_up_over_the_processes():
+    """benchmarks/evaluate.py's breakdown: every stage of `evaluate.STAGES` (the search
+    apart from the network), summed over the processes, the rest what no stage claims
+    (jobs x the wall time, less the stages), the rows summing to the processes' time."""
     from minimal_autoavatar.evaluate import STAGES
 
+    assert "heights search" in STAGES and "rollout" in STAGES
     script = _script("evaluate")
     seconds = {s: (10.0 * (i + 1), 9.0 * (i + 1)) for i, s in enumerate(STAGES)}
-    table = script.stage_table(seconds, [4.0, 3.0], wall=300.0, cpu=250.0)
-    rows = [line.split(" | ") for line in table.splitlines()[2:]]
-    walls = {r[0].lstrip("| "): float(r[1]) for r in rows}
-    assert walls["rollout: the network (encoder and decoder)"] == 6  # 10 - 4
-    assert walls["rollout: the observer-point search (heights)"] == 4
-    assert walls["the rest (loading the models and data, the tables)"] == 300 - 210
-    assert sum(w for s, w in walls.items() if s != "all") == walls["all"] == 300
-    assert len(rows) == len(STAGES) + 3  # the rollout in two, the rest, all
-    # The search is timed where the models call it.
-    calls = []
-    timed = script._timed(lambda x: calls.append(x) or 2 * x, spent := [0.0, 0.0])
-    assert timed(3) == 6 and calls == [3] and spent[0] >= 0 and spent[1] >= 0
+    stages = sum(10.0 * (i + 1) for i in range(len(STAGES)))
+    for jobs in (1, 2):
+        table = script.stage_table(seconds, wall=300.0, cpu=500.0, jobs=jobs)
+        assert f"the {jobs} process" in table.splitlines()[0]
+        rows = [line.split(" | ") for line in table.splitlines() if line.startswith("| ")][2:]
+        walls = {r[0].lstrip("| "): float(r[1]) for r in rows}
+        rest = "the rest (starting the processes, loading the models and data)"
+        assert walls[rest] == jobs * 300 - stages
+        assert sum(w for s, w in walls.items() if s != "all") == walls["all"] == jobs * 300
+        assert len(rows) == len(STAGES) + 2  # the stages, the rest, all

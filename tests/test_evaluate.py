@@ -257,3 +257,28 @@ def test_a_cached_evaluation_computes_only_what_changed(tiny, model, tmp_path):
     # Another evaluation (here: other steps) does not read these records.
     other = evaluate([hold], tiny, "B", **{**args, "steps": (1, 3)})
     assert other.seconds["truth heights"][0] > 0 and {r["k"] for r in other.steps} == {1, 3}
+
+
+def test_rollouts_in_worker_processes_give_the_same_tables(tiny, model):
+    """jobs = 2 spreads the rollouts over two processes (each opens the dataset itself): the
+    same rows as in this process, the stages' seconds summed over the workers, the search
+    charged apart from the network; a bad ``jobs`` is refused by name."""
+    hold = Reference("hold", tiny.template("B"))
+    args = dict(splits=("extrapolation",), steps=(1, 2), every=10, resolution=None,
+                max_rollouts=2)  # fmt: skip
+    here = evaluate([hold, model], tiny, "B", **args)
+    spread = evaluate([hold, model], tiny, "B", jobs=2, **args)
+    pairs = [*zip(here.steps, spread.steps, strict=True)]
+    for a, b in pairs + [*zip(here.dynamics, spread.dynamics, strict=True)]:
+        assert a.keys() == b.keys()  # the same up to float rounding (fewer threads per worker)
+        for m in a:
+            assert (
+                a[m] == b[m]
+                if isinstance(a[m], str)
+                else a[m] == pytest.approx(b[m], rel=1e-4, abs=1e-9, nan_ok=True)
+            ), m
+    for e in (here, spread):
+        assert e.seconds["heights search"][0] > 0 and e.seconds["rollout"][0] > 0, e.seconds
+    for bad in (0, 1.5, "2"):
+        with pytest.raises(ValueError, match="jobs must be"):
+            evaluate([hold], tiny, "B", jobs=bad, **args)

@@ -34,7 +34,8 @@ def test_include_blocks_are_the_files_they_name(name):
 
 def test_every_generated_table_names_the_command_that_wrote_it():
     files = sorted(results.RESULTS.glob("*.md"))
-    assert {p.stem for p in files} >= {"ablation", "evaluate", "evaluate_stages", "history_length"}
+    made = {"ablation", "evaluate", "evaluate_volume", "evaluate_dynamics", "evaluate_stages"}
+    assert {p.stem for p in files} >= made | {"history_length"}
     included = "".join((ROOT / d).read_text() for d in results.DOCUMENTS)
     for path in files:
         first = path.read_text().splitlines()[0]
