@@ -102,10 +102,14 @@ def test_crash_is_reported_with_the_case():
 @pytest.mark.parametrize(
     "name",
     [
+        "check_oscillator_step",
         "check_joint_association_matrix",
+        "check_neighbour_features",
+        "check_weighted_pooling",
         "check_sdf_and_gradient",
         "check_igr_terms",
         "check_inside_fraction",
+        "check_rollout_step",
         "check_volume_change_error",
     ],
 )

@@ -69,3 +69,26 @@ def test_notebook_opens_with_its_notation_table(path):
     assert set(mine) == used_here, (set(mine) ^ used_here, "keep the table and GLOSSARY.md equal")
     for symbol, (meaning, code) in mine.items():
         assert [meaning, code] == glossary[symbol][:2], symbol
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_one_symbol_table_one_departures_table_and_explorations(path):
+    """The Notation table is the notebook's only table of symbols; one cell lists its
+    departures from the paper as a table (the paper, this notebook, why); one cell offers
+    explorations (**Try it.**); the guide's section of the notebook lists both."""
+    nb = nbformat.read(path, as_version=4)
+    markdown = [c.source for c in nb.cells if c.cell_type == "markdown"]
+    symbol_tables = [s for s in markdown if re.search(r"(?m)^\| *(symbol|paper) *\|", s)]
+    assert len(symbol_tables) == 1 and symbol_tables[0].startswith("**Notation.**")
+    departures = [s for s in markdown if s.startswith("**Departures from the paper.**")]
+    assert len(departures) == 1, "one cell starts with **Departures from the paper.**"
+    lines = departures[0].splitlines()
+    assert "| the paper | this notebook | why |" in lines
+    rows = [
+        ln for ln in lines if ln.startswith("| ") and not ln.startswith(("| the paper", "| ---"))
+    ]
+    assert rows and all(len(r.strip().strip("|").split(" | ")) == 3 for r in rows), rows
+    assert sum(s.startswith("**Try it.**") for s in markdown) == 1
+    guide = (ROOT / "notebooks" / "INSTRUCTORS.md").read_text()
+    section = re.search(rf"(?ms)^## {path.name[:2]} .*?(?=^## |\Z)", guide)[0]
+    assert "- **Departures**" in section and "- **Try it**" in section, path.name[:2]

@@ -188,6 +188,39 @@ def test_building_blocks():
     assert points_along_normals(0.3 * n, n, hs).shape == (5, 6, 3)
 
 
+def test_refinement_keeps_the_bracket_and_is_the_second_half_of_the_search():
+    """Exercise 1.2's reference refinement, on the brackets of the coarse search, gives the
+    heights of signed_heights, one SDF call on M points a step, never outside the bracket."""
+    from minimal_autoavatar.course.exercises.nb01 import refine_bracket
+
+    n = unit_dirs(300, seed=6).double()
+    v = 0.3 * n
+
+    def flat(x):  # a wavy sphere flattened by tanh: not a distance, curved along every ray
+        return 0.002 * torch.tanh(
+            (x.norm(dim=-1) - 0.33 - 0.02 * torch.sin(30 * x).prod(-1)) / 0.002
+        )
+
+    hs = height_samples(6, dtype=torch.float64)
+    b = bracket_first_crossing(flat(points_along_normals(v, n, hs)), hs)
+    seen = []
+
+    def recording(x):
+        seen.append(((x - v) * n).sum(-1))  # the height of each point on its own ray
+        return flat(x)
+
+    for method in ("secant", "bisection"):
+        seen.clear()
+        h = refine_bracket(recording, v, n, b, 4, method=method)
+        assert torch.equal(h, signed_heights(flat, v, n, n_iters=4, method=method))
+        assert len(seen) == 4 and all(s.shape == (300,) for s in seen)  # one call of M a step
+        lo, hi = b.h_lo - 1e-12, b.h_hi + 1e-12
+        assert all(bool(((s >= lo) & (s <= hi))[b.found].all()) for s in seen)  # never leaves
+    # no step: the secant point of the coarse bracket, h_min where there is none
+    first = torch.where(b.found, secant_step(b.h_lo, b.f_lo, b.h_hi, b.f_hi), b.h_lo)
+    assert torch.equal(refine_bracket(flat, v, n, b, 0), first)
+
+
 def test_bad_inputs_give_clear_errors():
     n = unit_dirs(10)
     sdf = sphere_sdf([0, 0, 0], 0.33)

@@ -27,8 +27,8 @@ CHECKS: list[str] = [
 POINTS: dict[str, int] = {
     "0.1": 2,  # quat_mul
     "0.2": 3,  # oscillator_step
-    "1.1": 1,  # secant_step
-    "1.2": 3,  # bracket_first_crossing
+    "1.1": 3,  # bracket_first_crossing
+    "1.2": 3,  # refine_bracket
     "2.1": 2,  # pose_derivative
     "2.2": 2,  # joint_association_matrix
     "2.3": 3,  # splat_face

@@ -96,3 +96,6 @@ def check_oscillator_step(func) -> None:
         "frequency omega_d = omega sqrt(1 - zeta^2) and decays as exp(-zeta omega h)), then "
         "add u / omega^2 back; an Euler step is not exact.",
     )
+
+
+check_oscillator_step.reference = oscillator_step  # `yours_or_reference`

@@ -60,6 +60,9 @@ def check_neighbour_features(func) -> None:
     )
 
 
+check_neighbour_features.reference = neighbour_features  # `yours_or_reference`
+
+
 def check_weighted_pooling(func) -> None:
     """Exercise 3.2: softmax over the k neighbours of the logits, then the weighted average
     of the features, ``func(features (..., N, k, F), logits (..., N, k)) -> (..., N, F)``."""
@@ -94,3 +97,6 @@ def check_weighted_pooling(func) -> None:
         hint="w = torch.softmax(logits, dim=-1) (over the k neighbours, the last dim of the "
         "logits), then (w[..., None] * features).sum(-2): a weighted average, not a maximum.",
     )
+
+
+check_weighted_pooling.reference = weighted_pooling  # `yours_or_reference`

@@ -83,6 +83,9 @@ def check_rollout_step(func) -> None:
     )
 
 
+check_rollout_step.reference = _reference  # `yours_or_reference`
+
+
 def _clips(*spans):
     from data_synth.dataset import Clip
 
