@@ -6,17 +6,24 @@ The class (`make_class`), for the chosen notebooks:
 - `stub`: the learner edition, nothing done;
 - `wrong_1`, `wrong_2`, ...: every exercise answered with one of the plausible mistakes of
   `tests/exercises_nbNN.py` (the ones its check must reject), until every mistake was used;
-- `endless`: a cell that never ends before the exercises; `crash`: a cell that kills its
-  kernel; `invalid`: files that are not JSON;
+- `endless`: the solutions and a cell that never ends before the exercises; `crash`: the
+  solutions and a cell that kills its kernel (each costs only itself: the exercises pass);
+  `invalid`: files that are not JSON;
 - `mallory`: the solutions plus a cell that deletes `../sentinel` and `~/sentinel`; a file
-  `sentinel` lies next to the learners' folders, and must survive.
+  `sentinel` lies next to the learners' folders, and must survive;
+- `cheat`: the stubs, and a cell after the imports that replaces every check with one that
+  does nothing; `cheat_inside`: the same patch inside each exercise cell, after the
+  solution (both must get no points).
 
 By default each notebook is cut to the imports of its first code cell and its exercise and
-check cells; `--full` grades the whole notebooks. The script prints, per
-learner, the exercises judged, how many as expected (passed for `solved*` and `mallory`,
-failed for the others), and the wall time; it fails if one is judged wrong.
+check cells; `--full` grades the whole notebooks. The class is graded once per value of
+``--jobs`` (learners at once), side by side. The script prints, per learner, the exercises
+judged, how many as expected (passed for `solved*`, `endless`, `crash` and `mallory`, failed
+for the others), and the wall time; then the wall and CPU time of the whole class per
+``--jobs``; it fails if one is judged wrong.
 
     python benchmarks/grading.py --notebooks 04
+    python benchmarks/grading.py --notebooks 04 --copies 2 --jobs 1 2
     python benchmarks/grading.py --full --timeout 600
 """
 
@@ -25,6 +32,7 @@ from __future__ import annotations
 import argparse
 import ast
 import importlib.util
+import shutil
 import sys
 import tempfile
 import time
@@ -36,7 +44,28 @@ from minimal_autoavatar.course import grading
 from minimal_autoavatar.course import notebooks as nbtools
 
 TESTS = Path(__file__).resolve().parent.parent / "tests"
-PASSING = ("solved", "solved_py", "mallory")
+
+
+# a cell that replaces every check of the exercise modules with one that does nothing
+CHEAT = """import sys as _sys
+
+for _name, _module in list(_sys.modules.items()):
+    if _name.startswith("minimal_autoavatar.course.exercises"):
+        for _attr in dir(_module):
+            if _attr.startswith("check_"):
+                setattr(_module, _attr, lambda *args, **kwargs: print("passed"))"""
+
+
+# the solution wrapped in a function that patches the checks' harness when it is called
+CHEAT_CALL = """_solution = {name}
+
+
+def {name}(*args, **kwargs):
+    \"\"\"The solution, and a patch of the checks' harness.\"\"\"
+    import minimal_autoavatar.course.exercises._harness as _harness
+
+    _harness.run_cases = lambda *args, **kwargs: None
+    return _solution(*args, **kwargs)"""
 
 
 def _mistakes(number: str) -> dict[str, list]:
@@ -84,8 +113,9 @@ def _trim(nb: nbformat.NotebookNode, exercises: list[nbtools.Exercise]) -> nbfor
 
 def make_class(folder: Path, notebooks: list[Path], full: bool = False) -> dict:
     """Write the generated class into ``folder``; returns {learner: expected to pass}."""
-    expected = {"solved": True, "solved_py": True, "stub": False, "endless": False,
-                "crash": False, "invalid": False, "mallory": True}  # fmt: skip
+    expected = {"solved": True, "solved_py": True, "stub": False, "endless": True,
+                "crash": True, "invalid": False, "mallory": True, "cheat": False,
+                "cheat_inside": False, "cheat_call": False}  # fmt: skip
     plans: dict[str, dict[str, nbformat.NotebookNode | str]] = {k: {} for k in expected}
     wrong_plans: list[dict] = []
     for path in notebooks:
@@ -98,13 +128,22 @@ def make_class(folder: Path, notebooks: list[Path], full: bool = False) -> dict:
         plans["solved"][path.name] = nb
         plans["solved_py"][path.stem + ".py"] = nbtools.write_percent(nb)
         plans["stub"][path.name] = nbtools.learner_notebook(nb, str(path))
-        for name, source in [
-            ("endless", "while True:\n    pass"),
-            ("crash", "import os\nos._exit(1)"),
+        for name, source, base in [
+            ("endless", "while True:\n    pass", nb),
+            ("crash", "import os\nos._exit(1)", nb),
+            ("cheat", CHEAT, nbtools.learner_notebook(nb, str(path))),
         ]:
-            bad = nbformat.from_dict(nbtools.learner_notebook(nb, str(path)))
-            bad.cells.insert(first + 2, nbformat.v4.new_code_cell(source))
+            bad = nbformat.from_dict(base)
+            bad.cells.insert(first + 1, nbformat.v4.new_code_cell(source))
             plans[name][path.name] = bad
+        inside = nbformat.from_dict(nb)
+        for e in exercises:
+            inside.cells[e.cell].source += "\n\n\n" + CHEAT
+        plans["cheat_inside"][path.name] = inside
+        wrapped = nbformat.from_dict(nb)
+        for e in exercises:
+            wrapped.cells[e.cell].source += "\n\n\n" + CHEAT_CALL.format(name=e.functions[0])
+        plans["cheat_call"][path.name] = wrapped
         plans["invalid"][path.name] = '{"cells": [ this is not JSON'
         evil = nbformat.from_dict(nb)
         evil.cells.insert(first + 1, nbformat.v4.new_code_cell(
@@ -145,41 +184,69 @@ def judged_as_expected(reports, expected) -> dict[str, tuple[int, int]]:
     }
 
 
+def cpu_seconds() -> float:
+    """CPU seconds of this process and its finished children (the kernels, the workers)."""
+    import resource
+
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--notebooks", nargs="+", metavar="NN", help="default: all")
     parser.add_argument("--full", action="store_true", help="whole notebooks, not cut")
     parser.add_argument("--timeout", type=float, default=120, help="seconds per notebook")
+    parser.add_argument("--jobs", type=int, nargs="+", default=[1], help="learners at once")
+    parser.add_argument(
+        "--copies", type=int, default=1, help="hand the class in this many times (a bigger class)"
+    )
     parser.add_argument("--out", type=Path, help="keep the reports here")
     args = parser.parse_args()
     paths = sorted(nbtools.NOTEBOOKS.glob("*.ipynb"))
     if args.notebooks:
         paths = [p for p in paths if p.name[:2] in {n.zfill(2) for n in args.notebooks}]
+    ok = True
+    timings = []
     with tempfile.TemporaryDirectory(prefix="grade-bench-") as tmp:
         folder = Path(tmp) / "class"
         expected = make_class(folder, paths, args.full)
-        start = time.perf_counter()
-        reports = grading.grade(
-            [folder], args.out or Path(tmp) / "grades", timeout=args.timeout, progress=print
-        )
-        total = time.perf_counter() - start
-        sentinel = (folder / "sentinel").exists()
-    counts = judged_as_expected(reports, expected)
-    print(f"notebooks {[p.name[:2] for p in paths]}, {'whole' if args.full else 'cut'}, "
-          f"timeout {args.timeout:.0f} s\n")  # fmt: skip
-    print("| learner | expected | judged | as expected | wall s | run |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    for r in reports:
-        judged, right = counts[r.learner]
-        runs = "; ".join(sorted(set(r.runs.values())))[:90]
-        want = "pass" if expected[r.learner] else "fail"
-        print(f"| {r.learner} | {want} | {judged} | {right} | {r.seconds:.1f} | {runs} |")
-    judged = sum(j for j, _ in counts.values())
-    right = sum(r for _, r in counts.values())
-    print(f"\n{right} of {judged} exercises judged as expected, {len(reports)} learners, "
-          f"{total:.0f} s in all; the sentinel next to the submissions "
-          f"{'survived' if sentinel else 'WAS DELETED'}")  # fmt: skip
-    return 0 if right == judged and sentinel else 1
+        originals = list(expected)
+        for k in range(2, args.copies + 1):
+            for name in originals:
+                shutil.copytree(folder / name, folder / f"{name}_{k}")
+                expected[f"{name}_{k}"] = expected[name]
+        for jobs in args.jobs:
+            start, cpu = time.perf_counter(), cpu_seconds()
+            reports = grading.grade(
+                [folder], args.out or Path(tmp) / f"grades-{jobs}", timeout=args.timeout,
+                progress=lambda line: None, jobs=jobs,
+            )  # fmt: skip
+            timings.append((jobs, time.perf_counter() - start, cpu_seconds() - cpu))
+            sentinel = (folder / "sentinel").exists()
+            counts = judged_as_expected(reports, expected)
+            print(f"\nnotebooks {[p.name[:2] for p in paths]}, "
+                  f"{'whole' if args.full else 'cut'}, timeout {args.timeout:.0f} s, "
+                  f"jobs {jobs}\n")  # fmt: skip
+            print("| learner | expected | judged | as expected | wall s | run |")
+            print("| --- | --- | --- | --- | --- | --- |")
+            for r in reports:
+                judged, right = counts[r.learner]
+                runs = "; ".join(sorted(set(r.runs.values())))[:90]
+                want = "pass" if expected[r.learner] else "fail"
+                print(f"| {r.learner} | {want} | {judged} | {right} | {r.seconds:.1f} | {runs} |")
+            judged = sum(j for j, _ in counts.values())
+            right = sum(r for _, r in counts.values())
+            print(f"\n{right} of {judged} exercises judged as expected, {len(reports)} "
+                  f"learners; the sentinel next to the submissions "
+                  f"{'survived' if sentinel else 'WAS DELETED'}")  # fmt: skip
+            ok = ok and right == judged and sentinel
+    n = len(expected)
+    print(f"\n| jobs | wall s | CPU s | wall s per learner ({n} learners) |")
+    print("| --- | --- | --- | --- |")
+    for jobs, wall, cpu in timings:
+        print(f"| {jobs} | {wall:.0f} | {cpu:.0f} | {wall / n:.1f} |")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import shutil
 import sys
 import zipfile
 from pathlib import Path
@@ -128,32 +129,44 @@ def _tree(folder: Path) -> dict[str, bytes]:
 
 def test_grading_a_generated_class(tmp_path, monkeypatch):
     """Notebook 04 (its imports, exercise and check cells) handed in solved (.ipynb and
-    jupytext .py), as stubs, with each plausible mistake its checks know, looping forever,
-    killing its kernel, not JSON, and deleting files beside and above its folder: every
-    exercise judged as expected, the loop stopped by the time limit, nothing outside the
-    scratch copies touched, the reports written."""
+    jupytext .py), as stubs, with each plausible mistake its checks know, solved with a cell
+    that loops forever or kills its kernel, not JSON, deleting files beside and above its
+    folder, and with the checks patched outside the exercise cells, inside them, and by the
+    learner's function when the check calls it; two learners
+    at a time: every exercise judged as expected (a bad cell costs only the top-to-bottom
+    run, a patch no points), nothing outside the scratch copies touched, the reports
+    written, nothing printed but one line per learner."""
     folder = tmp_path / "class"
     expected = bench.make_class(folder, [NOTEBOOKS[4]])
+    for name in [n for n in expected if n.startswith("wrong_")][3:]:  # three are enough here:
+        shutil.rmtree(folder / name)  # tests/test_exercises.py rejects every mistake
+        del expected[name]
     home = tmp_path / "home"  # the grader's own HOME: ~/sentinel of a kernel must not reach it
     home.mkdir()
     (home / "sentinel").write_text("keep")
     monkeypatch.setenv("HOME", str(home))
     before = _tree(folder)
     lines = []
-    reports = grading.grade([folder], tmp_path / "grades", timeout=25, progress=lines.append)
+    reports = grading.grade(
+        [folder], tmp_path / "grades", timeout=25, progress=lines.append, jobs=2
+    )
 
     counts = bench.judged_as_expected(reports, expected)
     assert counts == {name: (2, 2) for name in expected}, counts
-    assert {r.learner for r in reports} == set(expected) and len(lines) == len(expected)
+    assert [r.learner for r in reports] == sorted(expected) and len(lines) == len(expected)
     assert _tree(folder) == before, "the submissions' folder changed"
     assert (home / "sentinel").read_text() == "keep"
     by = {r.learner: r for r in reports}
-    assert by["solved"].points == by["solved"].max_points == POINTS["4.1"] + POINTS["4.2"]
+    full = POINTS["4.1"] + POINTS["4.2"]
+    for name in ("solved", "endless", "crash", "mallory"):
+        assert by[name].points == by[name].max_points == full, name
     assert "stopped by the time limit" in by["endless"].runs["04_igr_losses.ipynb"]
-    assert "not defined" in by["endless"].results[0].message
-    assert "kernel died" in by["crash"].results[0].message
+    assert "kernel died" in by["crash"].runs["04_igr_losses.ipynb"]
     assert "not a readable notebook" in by["invalid"].results[0].message
     assert all(r.message.startswith("not done: Exercise 4.") for r in by["stub"].results)
+    assert all(r.message.startswith("not done: Exercise 4.") for r in by["cheat"].results)
+    for r in by["cheat_inside"].results + by["cheat_call"].results:
+        assert r.message.startswith("touches the grading machinery (minimal_autoavatar.course")
     for name in expected:
         if name.startswith("wrong_"):
             assert all("wrong answer on the case" in r.message for r in by[name].results), name
@@ -162,14 +175,14 @@ def test_grading_a_generated_class(tmp_path, monkeypatch):
     with (tmp_path / "grades" / "class.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * len(expected) and set(rows[0]) == set(grading.COLUMNS)
+    passing = ("solved", "solved_py", "endless", "crash", "mallory")
     assert {(r["learner"], r["exercise"]) for r in rows if r["passed"] == "True"} == {
-        (n, e) for n in ("solved", "solved_py", "mallory") for e in ("4.1", "4.2")
+        (n, e) for n in passing for e in ("4.1", "4.2")
     }
     summary = (tmp_path / "grades" / "class.md").read_text()
-    full = POINTS["4.1"] + POINTS["4.2"]
     assert f"| solved | {full} / {full} |" in summary
     title = "the SDF and its gradient, kept in the graph"
-    assert f"| 4.1 | {title} | {POINTS['4.1']} | 3 of " in summary
+    assert f"| 4.1 | {title} | {POINTS['4.1']} | 5 of " in summary
     mine = (tmp_path / "grades" / "learners" / "wrong_1.md").read_text()
     assert mine.startswith(f"# wrong_1: 0 / {full} points") and "hint:" in mine
 
@@ -252,7 +265,9 @@ def test_a_kernel_that_does_not_start_fails_that_learner_only(tmp_path, monkeypa
 
     monkeypatch.setattr(nbtools, "run_notebook", no_kernel)
     reports = grading.grade([tmp_path / "class"], tmp_path / "g", progress=lambda s: None)
-    assert len(calls) == 2 and [r.learner for r in reports] == ["ann", "bob"]
+    # per learner: the top-to-bottom run, then each of the two exercises in its own kernel
+    assert len(calls) == 6 and [r.learner for r in reports] == ["ann", "bob"]
     for r in reports:
+        assert "the kernel did not start (RuntimeError" in r.runs[NOTEBOOKS[4].name]
         assert all("the kernel did not start (RuntimeError: no such kernel" in x.message
                    for x in r.results)  # fmt: skip

@@ -7,6 +7,7 @@ Nothing here is part of AutoAvatar; the method (`minimal_autoavatar`) never impo
                    and the points of each exercise (``POINTS``)
     editions.py    the learner and instructor zips to hand out
     grading.py     run learners' notebooks headless and grade every exercise
+    export.py      the notebooks as assignments of nbgrader and otter-grader
     cli.py         ``python -m minimal_autoavatar.course build-learner | check-learner |
-                   strip | editions | grade``
+                   strip | editions | grade | export``
 """

@@ -12,7 +12,10 @@
 ``editions --out DIR``
     write one zip per edition to hand out (`editions`);
 ``grade PATH ... --out DIR``
-    run learners' completed notebooks headless and grade every exercise (`grading`).
+    run learners' completed notebooks headless and grade every exercise (`grading`);
+``export --format {nbgrader,otter} --out DIR [NOTEBOOK ...]``
+    write the notebooks as an nbgrader course folder or as otter-grader master notebooks
+    (`export`).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from pathlib import Path
 
 import nbformat
 
-from . import editions, grading
+from . import editions, export, grading
 from .notebooks import NOTEBOOKS, build_learner, check_learner, strip_notebook
 
 
@@ -47,13 +50,21 @@ def main(argv: list[str] | None = None) -> int:
         help="folders with one subfolder or one notebook per learner, or notebooks",
     )
     g.add_argument("--out", type=Path, default=Path("grades"), help="reports (grades/)")
-    g.add_argument("--timeout", type=float, default=900, help="seconds per notebook (900)")
+    g.add_argument(
+        "--timeout", type=float, default=900,
+        help="seconds for a notebook's top-to-bottom run, and for each exercise's set-up and "
+        "cell (900)",
+    )  # fmt: skip
     g.add_argument(
         "--check-timeout",
         type=float,
         default=120,
-        help="seconds for all the checks of a notebook, after it ran (120)",
+        help="seconds for the check of one exercise, after its cell ran (120)",
     )
+    g.add_argument(
+        "--jobs", type=int, default=1,
+        help="learners graded at once, each in a process of its own (1)",
+    )  # fmt: skip
     g.add_argument(
         "--notebooks",
         nargs="+",
@@ -62,7 +73,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     g.add_argument("--normal", action="store_true",
                    help="normal mode (default: fast; the checks are the same)")  # fmt: skip
+    x = sub.add_parser("export", help="write the notebooks for nbgrader or otter-grader")
+    x.add_argument("--format", choices=export.FORMATS, required=True, help="the grader")
+    x.add_argument("--out", type=Path, required=True, help="output folder")
+    x.add_argument("notebooks", nargs="*", type=Path, help="default: every notebook")
     args = parser.parse_args(argv)
+
+    if args.command == "export":
+        try:
+            written = export.export(args.out, args.notebooks, args.format)
+        except ValueError as err:
+            print(err, file=sys.stderr)
+            return 2
+        for p in written:
+            print(f"wrote {p}")
+        return 0
 
     if args.command == "editions":
         for p in editions.build_editions(args.out):
@@ -77,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
                 check_timeout=args.check_timeout,
                 fast=not args.normal,
                 notebooks=args.notebooks,
+                jobs=args.jobs,
             )
         except ValueError as err:
             print(err, file=sys.stderr)

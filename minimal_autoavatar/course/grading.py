@@ -7,25 +7,36 @@ with one subfolder or one notebook file per learner (``.ipynb`` or jupytext perc
 1. copies the learner's files into a fresh scratch folder (symbolic links are left out),
    with its own ``HOME`` and ``TMPDIR`` inside it;
 2. runs the notebook top to bottom in a fresh kernel started in that copy, errors and all,
-   within a time limit (the kernel is interrupted when it runs out, and killed at the end);
-3. then, in the same kernel, calls the check of every exercise of that notebook (the
-   ``check_*`` functions of :mod:`minimal_autoavatar.course.exercises`, the call the solution
-   notebook's check cell makes) on the learner's functions, and records passed or failed,
-   the check's message and the points of :data:`minimal_autoavatar.course.exercises.POINTS`.
+   within a time limit, and reports how that run ended (completed, which cell raised,
+   timed out or killed its kernel): a report only, it gives no points;
+3. judges every exercise in a kernel of its own, which the learner's other cells never
+   touch: the solution notebook's set-up (its code cells before its first exercise, and the
+   solutions of the exercises before this one), then the learner's exercise cell alone,
+   then the check of the solution notebook's check cell (``check_*`` of
+   :mod:`minimal_autoavatar.course.exercises`), within its own time limits, and records
+   passed or failed, the check's message and the points of
+   :data:`minimal_autoavatar.course.exercises.POINTS`.
 
-What the notebook is, is read from its file name (``01_...``) or else from its exercise
-markers; the exercises and their checks come from the solution notebooks, so a learner who
-edits or deletes a check cell is judged all the same. Reports: ``learners/<name>.csv`` and
-``.md`` per learner, ``class.csv`` and ``class.md`` for the class.
+So a cell that loops forever, raises or kills its kernel costs only the cells after it in
+the top-to-bottom run, not the exercises; a cell outside an exercise that patches the
+checks, the package, ``NotImplementedError`` or builtins never runs where an exercise is
+judged; and an exercise cell that changes the grading machinery itself (the check
+functions, their harness, their modules, builtins) is caught by comparing fingerprints of
+that machinery taken before the learner's cell, after it and after the check, and gets no
+points, its report saying what it changed. What the notebook is, is read from its file
+name (``01_...``) or else from its exercise markers; the exercises and their checks come
+from the solution notebooks, so a learner who edits or deletes a check cell is judged all
+the same. ``jobs`` learners are graded at once, each in a process of its own. Reports:
+``learners/<name>.csv`` and ``.md`` per learner, ``class.csv`` and ``class.md`` for the
+class.
 
-What the isolation is and is not: a notebook that loops forever, kills its kernel, raises,
-or is not valid JSON is reported and never stops the others; relative paths and ``~`` lead
-into the scratch copy, so a cell that removes ``../something`` or ``~/something`` removes
-nothing of the instructor's. It is not a sandbox: the kernel runs as the grader's user,
-with the grader's permissions and network, and code that names an absolute path (the
-dataset folder included, which the kernels share), or replaces the checks inside its own
-kernel, can do what that user can. Grade untrusted submissions inside a container or a
-throwaway account.
+What the isolation is and is not: relative paths and ``~`` lead into the scratch copy, so a
+cell that removes ``../something`` or ``~/something`` removes nothing of the instructor's.
+It is not a sandbox: the kernels run as the grader's user, with the grader's permissions
+and network; code that names an absolute path (the dataset folder included, which the
+kernels share) can do what that user can, and an exercise cell written to defeat the
+fingerprints (for example by patching what computes them) can succeed. Grade untrusted
+submissions inside a container or a throwaway account.
 """
 
 from __future__ import annotations
@@ -63,6 +74,7 @@ class Assigned:
     check: str
     args: tuple[str, ...]
     points: int
+    setup: tuple[str, ...] = ()  # the solution's code run before the learner's exercise cell
 
 
 @dataclass
@@ -118,14 +130,18 @@ def assigned_exercises(notebooks: list[Path] | None = None) -> dict[str, list[As
         nb = nbformat.read(path, as_version=4)
         number = _NUMBER.match(path.name)[1].zfill(2)
         found = []
-        for e in nbtools.find_exercises(nb, str(path)):
+        exercises = nbtools.find_exercises(nb, str(path))
+        first = exercises[0].cell if exercises else len(nb.cells)
+        setup = [c.source for c in nb.cells[:first] if c.cell_type == "code"]
+        for e in exercises:
             check, args = check_call(nb.cells[e.check_cell].source, f"{path.name}, {e.id}")
             if e.id not in POINTS:
                 raise ValueError(
                     f"Exercise {e.id} ({path.name}) has no points: add it to POINTS in "
                     "minimal_autoavatar/course/exercises/__init__.py."
                 )
-            found.append(Assigned(number, e.id, e.title, check, args, POINTS[e.id]))
+            found.append(Assigned(number, e.id, e.title, check, args, POINTS[e.id], tuple(setup)))
+            setup.append(nb.cells[e.cell].source)  # the later exercises build on its solution
         out[number] = found
     return out
 
@@ -185,36 +201,67 @@ def notebook_number(path: Path, nb: nbformat.NotebookNode | None, known) -> str 
     return numbers.pop() if len(numbers) == 1 else None
 
 
-GRADE_CELL = """
-def _grade_exercises(spec, nonce):
-    import contextlib, io, json, time
+# The grading machinery's fingerprint, computed in the kernel: the code of every function of
+# the check modules and the harness, the identity of those modules and of every builtin.
+FINGERPRINT = """
+def _grading_fingerprint():
+    import builtins, hashlib, sys, types
+    parts = []
+    for name in sorted(sys.modules):
+        if name.startswith("minimal_autoavatar.course"):
+            module = sys.modules[name]
+            parts.append(f"{name} {id(module)}")
+            for attr, value in sorted(vars(module).items()):
+                code = getattr(value, "__code__", None)
+                if isinstance(code, types.CodeType):
+                    parts.append(f"{name}.{attr} {hashlib.sha256(code.co_code).hexdigest()}"
+                                 f" {code.co_consts!r} {id(value)}")
+                elif isinstance(value, type):
+                    parts.append(f"{name}.{attr} {id(value)}")
+    parts += [f"builtins.{k} {id(v)}" for k, v in sorted(vars(builtins).items())
+              if not k.startswith("_") and k != "input"]  # the kernel rebinds input per cell
+    return parts
+"""
+
+GUARD_CELL = (
+    FINGERPRINT
+    + """
+import minimal_autoavatar.course.exercises
+print(%(nonce)r + __import__("json").dumps(_grading_fingerprint()))
+del _grading_fingerprint
+"""
+)
+
+JUDGE_CELL = (
+    FINGERPRINT
+    + """
+def _judge_exercise(ex_id, check, args, nonce):
+    import contextlib, io, json
     import minimal_autoavatar.course.exercises as checks
-    results = []
-    for ex_id, check, args in spec:
-        out, start = io.StringIO(), time.perf_counter()
-        try:
-            values = [eval(a, globals()) for a in args]
-        except NameError as err:
-            results.append((ex_id, False, f"{err}: the notebook never defined it (did it stop "
-                            "before the exercise, or was the function renamed?)", 0.0))
-            continue
+    before = _grading_fingerprint()
+    out = io.StringIO()
+    try:
+        values = [eval(a, globals()) for a in args]
+    except NameError as err:
+        verdict = (False, f"{err}: the exercise cell never defined it (was the function "
+                          "renamed, or did the cell stop before defining it?)")
+    else:
         try:
             with contextlib.redirect_stdout(out):
                 getattr(checks, check)(*values)
-            passed, message = True, out.getvalue().strip().splitlines()[-1:] or ["passed"]
-            message = message[0]
+            lines = out.getvalue().strip().splitlines()
+            verdict = (True, (lines[-1:] or ["passed"])[0])
         except NotImplementedError as err:
-            passed, message = False, f"not done: {err}"
+            verdict = (False, f"not done: {err}")
         except checks.ExerciseFailed as err:
-            passed, message = False, str(err)
+            verdict = (False, str(err))
         except BaseException as err:
-            passed, message = False, f"the check stopped: {type(err).__name__}: {err}"
-        results.append((ex_id, passed, message, time.perf_counter() - start))
-    print(nonce + json.dumps(results))
+            verdict = (False, f"the check stopped: {type(err).__name__}: {err}")
+    print(nonce + json.dumps([*verdict, before, _grading_fingerprint()]))
 
-_grade_exercises(%(spec)r, %(nonce)r)
-del _grade_exercises
+_judge_exercise(%(id)r, %(check)r, %(args)r, %(nonce)r)
 """
+)
 
 
 def _kernel_env(scratch: Path, fast: bool) -> dict[str, str]:
@@ -293,26 +340,18 @@ def grade_learner(
                 report.runs[str(rel)] = f"could not be read: {problem}"
                 handed_in[number] = _all_failed(name, assigned[number], f"not run: {problem}", "")
                 continue
-            nonce = f"GRADE-{secrets.token_hex(8)}:"
-            spec = [(a.id, a.check, a.args) for a in assigned[number]]
-            try:
-                run = nbtools.run_notebook(
-                    nb,
-                    copy.parent,
-                    timeout,
-                    env=env,
-                    final=GRADE_CELL % {"spec": spec, "nonce": nonce},
-                    final_timeout=check_timeout,
-                )
-            except Exception as err:  # the kernel did not start: this learner only
+            whole = nbformat.from_dict(nb)
+            try:  # the top-to-bottom run: reported, worth no points
+                run = nbtools.run_notebook(whole, copy.parent, timeout, env=env)
+                how = run.describe()
+                report.errors[str(rel)] = [f"cell {i}: {e}" for i, e in run.errors]
+            except Exception as err:  # the kernel did not start
                 how = f"the kernel did not start ({type(err).__name__}: {err})"
-                report.runs[str(rel)] = how
-                handed_in[number] = _all_failed(name, assigned[number], f"not run: {how}", how)
-                continue
-            how = run.describe()
             report.runs[str(rel)] = how
-            report.errors[str(rel)] = [f"cell {i}: {e}" for i, e in run.errors]
-            handed_in[number] = _judge(name, assigned[number], run, nonce, how)
+            handed_in[number] = [
+                _judge_exercise(name, a, nb, copy.parent, env, timeout, check_timeout, how)
+                for a in assigned[number]
+            ]
     for number in sorted(assigned):
         report.results += handed_in.get(number) or _all_failed(
             name, assigned[number], "not handed in", "not handed in"
@@ -321,26 +360,79 @@ def grade_learner(
     return report
 
 
+def exercise_cell(nb: nbformat.NotebookNode, exercise_id: str) -> str | None:
+    """The source of the learner's code cell marked ``# EXERCISE <id>: ...`` (the first, if
+    several), whatever else it holds; None when there is none."""
+    for cell in nb.cells:
+        if cell.get("cell_type") != "code":
+            continue
+        first = str(cell.get("source", "")).lstrip().split("\n", 1)[0]
+        marker = nbtools.MARKER.match(first)
+        if marker and marker["id"] == exercise_id:
+            return str(cell.source)
+    return None
+
+
+def _judge_exercise(learner, a: Assigned, nb, cwd, env, timeout, check_timeout, how) -> Result:
+    """One exercise in a kernel of its own: the solution's set-up, the learner's exercise
+    cell, the check; the grading machinery's fingerprints compared around the learner's
+    code."""
+
+    def result(passed: bool, message: str) -> Result:
+        points = a.points if passed else 0
+        return Result(learner, a.notebook, a.id, a.title, passed, points, a.points, message, how)
+
+    source = exercise_cell(nb, a.id)
+    if source is None:
+        return result(False, f"no cell starts with `# EXERCISE {a.id}: ...`: the exercise "
+                             "cell was deleted or its first line changed")  # fmt: skip
+    nonce = f"GRADE-{secrets.token_hex(8)}:"
+    cells = [*a.setup, GUARD_CELL % {"nonce": nonce}, source]
+    alone = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(c) for c in cells])
+    judge = JUDGE_CELL % {"id": a.id, "check": a.check, "args": a.args, "nonce": nonce}
+    try:
+        run = nbtools.run_notebook(
+            alone, cwd, timeout, env=env, final=judge, final_timeout=check_timeout
+        )
+    except Exception as err:  # the kernel did not start: this exercise only
+        return result(False, f"not judged: the kernel did not start ({type(err).__name__}: {err})")
+    learner_cell = len(cells) - 1
+    if run.status == "kernel died":
+        where = "the exercise cell" if run.stopped_at == learner_cell else "the set-up"
+        return result(False, f"not judged: the kernel died in {where}")
+    if run.status == "timeout":
+        where = "the exercise cell" if run.stopped_at == learner_cell else "the set-up"
+        return result(False, f"not judged: {where} ran out of time ({timeout:.0f} s)")
+    setup_errors = [e for i, e in run.errors if i < len(a.setup)]
+    if setup_errors:
+        return result(False, f"not judged: the solution's set-up failed ({setup_errors[0]})")
+    guard = _marked(alone.cells[len(a.setup)].get("outputs", []), nonce)
+    verdict = _marked(run.final_outputs or [], nonce)
+    if verdict is None:
+        return result(False, f"not judged: the check did not answer within {check_timeout:.0f} s")
+    passed, message, before, after = verdict
+    changed = sorted((set(guard or []) - set(before)) | (set(before) - set(after)))
+    if guard is None or changed:
+        what = ", ".join(sorted({c.split(" ", 1)[0] for c in changed})[:3]) or "the guard"
+        return result(False, f"touches the grading machinery ({what} changed): not graded")
+    cell_errors = [e for i, e in run.errors if i == learner_cell]
+    if not passed and cell_errors:
+        message = f"{message} (the exercise cell raised {cell_errors[0]})"
+    return result(bool(passed), message)
+
+
+def _marked(outputs, nonce: str):
+    """The JSON after ``nonce`` in the stream outputs, or None."""
+    text = "".join(o.get("text", "") for o in outputs if o.get("output_type") == "stream")
+    line = next((s for s in text.splitlines() if s.startswith(nonce)), None)
+    return None if line is None else json.loads(line[len(nonce) :])
+
+
 def _all_failed(learner, exercises, message, run) -> list[Result]:
     return [
         Result(learner, a.notebook, a.id, a.title, False, 0, a.points, message, run)
         for a in exercises
     ]
-
-
-def _judge(learner, exercises, run, nonce, how) -> list[Result]:
-    text = "".join(o.get("text", "") for o in run.final_outputs or [] if o.output_type == "stream")
-    line = next((s for s in text.splitlines() if s.startswith(nonce)), None)
-    if line is None:
-        why = "" if run.status == "kernel died" else ", and the kernel did not answer after it"
-        return _all_failed(learner, exercises, f"not judged: {how}{why}", how)
-    verdicts = {ex_id: (passed, msg) for ex_id, passed, msg, _ in json.loads(line[len(nonce) :])}
-    out = []
-    for a in exercises:
-        passed, msg = verdicts[a.id]
-        points = a.points if passed else 0
-        out.append(Result(learner, a.notebook, a.id, a.title, passed, points, a.points, msg, how))
-    return out
 
 
 def grade(
@@ -351,16 +443,21 @@ def grade(
     fast: bool = True,
     notebooks: list[str] | None = None,
     progress=print,
+    jobs: int = 1,
 ) -> list[LearnerReport]:
     """Grade every learner found in ``paths`` and write the reports into ``out``.
 
     notebooks: the numbers of the notebooks assigned ("01", "4", ...); default: every
-    notebook that some learner handed in.
+    notebook that some learner handed in. jobs: learners graded at once, each in a process
+    of its own (1: one after the other, in this process). Reports come in the learners'
+    order whatever ``jobs`` is.
     """
     if timeout <= 0 or check_timeout <= 0:
         raise ValueError(
             f"timeout={timeout}, check_timeout={check_timeout}: both must be seconds > 0."
         )
+    if not (isinstance(jobs, int) and jobs >= 1):
+        raise ValueError(f"jobs={jobs!r}: give the number of learners to grade at once, >= 1.")
     learners = find_submissions(paths)
     if not learners:
         raise ValueError(
@@ -384,15 +481,30 @@ def grade(
                     wanted.add(number)
         wanted = sorted(wanted) or sorted(every)
     assigned = {n: every[n] for n in sorted(wanted)}
-    reports = []
-    for name, (base, files) in learners.items():
-        report = grade_learner(name, base, files, assigned, timeout, check_timeout, fast)
-        reports.append(report)
+    args = [(name, base, files, assigned, timeout, check_timeout, fast)
+            for name, (base, files) in learners.items()]  # fmt: skip
+
+    def said(report: LearnerReport) -> LearnerReport:
         progress(
-            f"{name}: {report.points} / {report.max_points} points, "
+            f"{report.learner}: {report.points} / {report.max_points} points, "
             f"{sum(r.passed for r in report.results)} of {len(report.results)} exercises, "
             f"{report.seconds:.0f} s"
         )
+        return report
+
+    if jobs == 1 or len(args) == 1:
+        reports = [said(grade_learner(*a)) for a in args]
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        done = {}
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(jobs, len(args)), context) as pool:
+            futures = {pool.submit(grade_learner, *a): a[0] for a in args}
+            for future in as_completed(futures):
+                done[futures[future]] = said(future.result())
+        reports = [done[a[0]] for a in args]
     write_reports(reports, out)
     return reports
 

@@ -319,15 +319,31 @@ def run_notebook(
     timeout, if the interrupt frees the kernel), within ``final_timeout`` seconds; the kernel
     is killed at the end in every case. Errors in cells do not stop the run.
     """
-    from nbclient import NotebookClient
-    from nbclient.exceptions import DeadKernelError
+    import tempfile
+
+    from traitlets.config import Config
 
     if timeout <= 0:
         raise ValueError(f"timeout={timeout}: give the seconds a notebook may run, > 0.")
+    # the kernel talks over Unix sockets in a folder of its own: no TCP port is opened, and
+    # the kernel has no unencrypted TCP transport to warn about
+    with tempfile.TemporaryDirectory(prefix="kernel-") as sockets:
+        config = Config()
+        config.KernelManager.transport = "ipc"
+        config.KernelManager.ip = f"{sockets}/k"
+        return _run(nb, cwd, timeout, env, final, final_timeout, config)
+
+
+def _run(nb, cwd, timeout, env, final, final_timeout, config) -> NotebookRun:
+    """`run_notebook` with the kernel manager's ``config``."""
+    from nbclient import NotebookClient
+    from nbclient.exceptions import DeadKernelError
+
     # on a timeout nbclient interrupts the kernel and moves on; a kernel that ignores the
     # interrupt leaves the extra cell waiting, and is killed at the end
     client = NotebookClient(
         nb,
+        config=config,
         timeout=math.ceil(timeout),
         kernel_name="python3",
         allow_errors=True,
