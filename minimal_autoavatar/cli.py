@@ -28,8 +28,12 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from .settings import fast_mode
+from .settings import FIRST_NOTEBOOK, fast_mode
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def _print_metrics(metadata: dict) -> None:
@@ -45,26 +49,54 @@ def _print_metrics(metadata: dict) -> None:
 
 def _rollout_and_write(
     model, ds, subject: str, motion: str, start: int, n: int, resolution: int, out: Path
-) -> list[Path]:
+) -> tuple[list[Path], dict[str, np.ndarray]]:
     """Roll the model out for n frames from ``start`` (fed the dataset's heights of the T frames
-    before it) and write its meshes beside the true surface (`rollout.write_rollout`)."""
+    before it), write its meshes and the GIF beside the true surface (`rollout.write_rollout`),
+    and ``rollout_error.png``: per frame, the mean distance from the true surface's vertices to
+    the prediction's mesh, beside Hold's and Template's on the same frames. Returns (the
+    paths, {predictor: (n,) mean distances, mm})."""
+    import numpy as np
+
+    from . import viz
+    from .evaluate import Reference, predictor_name, rollout_predictor
+    from .metrics import scan_to_mesh_distance
     from .rollout import rollout, write_rollout
     from .targets import scan_heights
 
     seq = ds.sequence(subject, motion)
     T = model.history
+    scan_h = scan_heights(ds, subject, motion)
     result = rollout(
         model,
         seq.fit_quats,
         seq.fit_trans,
         start,
         n,
-        history=scan_heights(ds, subject, motion)[start - T : start],
+        history=scan_h[start - T : start],
         mesh_resolution=resolution,
         progress=True,
     )
-    truth = ds.true_surface(subject, motion)[start : start + n].numpy()
-    return write_rollout(result, out, truth, ds.template(subject).faces.numpy())
+    tpl = ds.template(subject)
+    truth, faces = ds.true_surface(subject, motion)[start : start + n].numpy(), tpl.faces.numpy()
+    paths = write_rollout(result, out, truth, faces)
+
+    def mean_mm(k: int, mesh) -> float:  # step k (1-based): the true surface to a mesh
+        return 1e3 * float(scan_to_mesh_distance(truth[k - 1], *mesh).mean())
+
+    steps = range(1, n + 1)
+    errors = {predictor_name(model): [mean_mm(k, result.meshes[k - 1]) for k in steps]}
+    for kind in ("hold", "template"):
+        reference = Reference(kind, tpl)
+        _, meshes, _ = rollout_predictor(reference, seq, scan_h, start, n, None, mesh_steps=steps)
+        errors[predictor_name(reference)] = [mean_mm(k, meshes[k]) for k in steps]
+    png = out / "rollout_error.png"
+    tmp = out / "rollout_error.tmp.png"
+    viz.error_per_frame(
+        errors, result.frames, tmp, "mean distance (mm)",
+        f"the true surface to each prediction, {subject}/{motion}",
+    )  # fmt: skip
+    os.replace(tmp, png)
+    return [*paths, png], {name: np.asarray(e) for name, e in errors.items()}
 
 
 def rollout_command(
@@ -99,9 +131,18 @@ def rollout_command(
     start = max(start, model.history)
     frames = min(frames, ds.sequence(subject, motion).n_frames - start)
     print(f"rollout of {subject}/{motion}, frames {start}..{start + frames - 1}, from {checkpoint}")
-    paths = _rollout_and_write(model, ds, subject, motion, start, frames, resolution, out)
-    print(f"wrote {len(paths) - 1} PLY files and {paths[-1]}")
+    paths, errors = _rollout_and_write(model, ds, subject, motion, start, frames, resolution, out)
+    print(f"wrote {len(paths) - 2} PLY files, {paths[-2]} and {paths[-1]}")
+    _print_errors(errors)
     return 0
+
+
+def _print_errors(errors: dict[str, np.ndarray]) -> None:
+    """One line: each predictor's mean distance to the true surface over the rollout."""
+    print(
+        "      mean distance to the true surface over the frames: "
+        + ", ".join(f"{name} {e.mean():.2f} mm" for name, e in errors.items())
+    )
 
 
 def demo(out: Path, data_root: Path | None = None) -> int:
@@ -144,8 +185,11 @@ def demo(out: Path, data_root: Path | None = None) -> int:
     start = 10 if fast_mode() else 20
     print(f"[3/4] rollout of {n} frames on the unseen motion {subject}/{motion}")
     resolution = 64 if fast_mode() else 128
-    paths = _rollout_and_write(model, ds, subject, motion, start, n, resolution, out / "rollout")
-    print(f"      wrote {len(paths) - 1} PLY meshes and {paths[-1]}")
+    paths, errors = _rollout_and_write(
+        model, ds, subject, motion, start, n, resolution, out / "rollout"
+    )
+    print(f"      wrote {len(paths) - 2} PLY meshes, {paths[-2]} and {paths[-1]}")
+    _print_errors(errors)
 
     print("[4/4] metrics")
     if fast_mode():
@@ -171,6 +215,12 @@ def demo(out: Path, data_root: Path | None = None) -> int:
             "evaluate"
         )
     print(f"done in {time.perf_counter() - t0:.0f} s.")
+    print(
+        f"open {paths[-2]} (the prediction coloured by its distance to the true surface, beside "
+        f"it) and {paths[-1]} (the mean distance per frame, beside Hold and Template).\n"
+        f"next: the first notebook, {FIRST_NOTEBOOK}: make lab (or: jupyter lab "
+        f"notebooks/{FIRST_NOTEBOOK})"
+    )
     return 0
 
 

@@ -33,6 +33,7 @@ import torch
 
 from geometry3d import check_shape
 from minimal_autoavatar.meshing import extract_mesh
+from minimal_autoavatar.metrics import scan_to_mesh_distance
 from minimal_autoavatar.model import AutoAvatar, Prediction
 
 __all__ = [
@@ -43,6 +44,8 @@ __all__ = [
     "predicted_mesh",
     "write_rollout",
 ]
+
+DISTANCE_CLIM_MM = 10.0  # the top of the colour scale of `write_rollout`'s distances
 
 
 @dataclass
@@ -218,10 +221,12 @@ def write_rollout(
     fps: float = 20.0,
 ) -> list[Path]:
     """PLY files ``frame_XXXX.ply`` of the predicted meshes, and ``rollout.gif``: the
-    rollout beside the true surface (truth (n, V, 3) with the template's faces) when given.
-    Every file is written beside its final name and renamed into place, and the frames of an
-    earlier rollout in ``out`` that this one does not have are removed, so the folder holds
-    one rollout, whole. Returns the written paths."""
+    rollout, and, when the true surface is given (truth (n, V, 3) with the template's faces),
+    the rollout coloured by each vertex's distance to it (mm, on a fixed scale of 0 to
+    ``DISTANCE_CLIM_MM``, so the frames compare) beside it. Every file is written beside its
+    final name and renamed into place, and the frames of an earlier rollout in ``out`` that
+    this one does not have are removed, so the folder holds one rollout, whole. Returns the
+    written paths."""
     import trimesh
 
     from minimal_autoavatar import viz
@@ -240,13 +245,29 @@ def write_rollout(
     for old in set(out.glob("frame_*.ply")) - set(paths):  # an earlier, longer rollout's
         old.unlink()
     sequences, faces_list = [list(result.meshes)], [None]
-    titles = ["rollout (prediction)"]
+    titles, scalars = ["rollout (prediction)"], None
     if truth is not None:
-        sequences.append(np.asarray(truth))
+        if faces is None:
+            raise ValueError("truth needs faces: pass the template's (F, 3) triangles.")
+        truth = np.asarray(truth)
+        sequences.append(truth)
         faces_list.append(faces)
-        titles.append("true surface")
+        titles = ["prediction: distance to the true surface", "true surface"]
+        if len(truth) != len(result.meshes):
+            raise ValueError(
+                f"truth must hold one surface per predicted frame ({len(result.meshes)}), "
+                f"got {len(truth)}."
+            )
+        pairs = zip(result.meshes, truth, strict=True)
+        scalars = [[1e3 * scan_to_mesh_distance(v, t, faces) for (v, _), t in pairs], None]
     gif = out / "rollout.gif"
-    tmp = viz.animate(sequences, faces_list, out / "rollout.tmp.gif", fps=fps, titles=titles)
+    tmp = viz.animate(
+        sequences, faces_list, out / "rollout.tmp.gif", fps=fps, titles=titles, scalars=scalars,
+        clim=(0.0, DISTANCE_CLIM_MM), cmap="inferno", window_size=(460, 520),
+        scalar_title="mm", zoom=1.35,
+        # upright at the panel's right edge, clear of the feet
+        scalar_bar=dict(vertical=True, position_x=0.86, position_y=0.2, height=0.6, width=0.06),
+    )  # fmt: skip
     os.replace(tmp, gif)
     paths.append(gif)
     return paths

@@ -14,6 +14,7 @@ from typing import TypeVar
 T = TypeVar("T")
 
 FAST_ENV = "AUTOAVATAR_FAST"
+FIRST_NOTEBOOK = "00_the_jiggling_body_dataset.ipynb"  # where a newcomer starts (notebooks/)
 
 
 def fast_mode() -> bool:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import sys
+from pathlib import Path
 
 _BACKEND: str | None = None
 
@@ -131,6 +132,29 @@ def polydata(verts, faces):
     return pv.PolyData(v, np.hstack([np.full((len(f), 1), 3), f]).ravel())
 
 
+def error_per_frame(
+    errors: dict, frames, path, ylabel: str = "mean error (mm)", title: str = ""
+) -> Path:
+    """A small PNG of each predictor's error against the frame: ``errors`` {name: (N,)
+    values} over ``frames`` (N,); returns the path."""
+    from matplotlib.figure import Figure  # no pyplot: the notebook's backend is left alone
+
+    fig = Figure(figsize=(6.4, 3.2), dpi=100)
+    ax = fig.subplots()
+    for name, values in errors.items():
+        ax.plot(list(frames), list(values), marker="o", markersize=3, label=name)
+    ax.set_xlabel("frame")
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(bottom=0)
+    if title:
+        ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(frameon=False)
+    fig.tight_layout()
+    fig.savefig(path)
+    return Path(path)
+
+
 def animate(
     sequences,
     faces,
@@ -143,6 +167,8 @@ def animate(
     window_size=(480, 480),
     stride: int = 1,
     scalar_title: str = "",
+    zoom: float = 0.92,
+    scalar_bar: dict | None = None,
 ):
     """Write a GIF (or MP4, by the suffix) of one or more mesh sequences side by side.
 
@@ -151,11 +177,14 @@ def animate(
         list of N (verts, faces) pairs in place of an array.
     faces: (F, 3) triangles, or a list of them (one per sequence; None for a sequence of
         (verts, faces) pairs).
-    scalars: optional list of (N, V) per-vertex values to colour by, with ``clim`` (for
-        the array sequences; None for the others).
+    scalars: optional list, one entry per sequence, of per-vertex values to colour by, with
+        ``clim``: (N, V) for an array sequence, a list of N arrays (one per mesh, of its
+        vertices) for a sequence of (verts, faces) pairs; None for a plain colour.
     stride: keep every ``stride``-th frame (a 60 fps sequence at stride 3 plays at 20 fps).
     scalar_title: the colour bar's title, e.g. ``"offset (mm)"``.
-    The camera frames the whole sequence (all frames), so raised arms and hops stay in view.
+    The camera frames the whole sequence (all frames), so raised arms and hops stay in view;
+    ``zoom`` above 1 crops the margin that framing the box's bounding sphere leaves.
+    scalar_bar: pyvista's ``scalar_bar_args`` for the colour bar (default: along the bottom).
     Returns the path. Renders off screen, so it works headless.
     """
     import imageio.v2 as imageio
@@ -193,6 +222,7 @@ def animate(
                 cmap=cmap,
                 smooth_shading=True,
                 show_scalar_bar=i == 0,
+                scalar_bar_args={"title": name, **(scalar_bar or {})},
             )
         pl.add_mesh(mesh, **kw)
         if titles:
@@ -201,7 +231,7 @@ def animate(
         pts = np.concatenate([v for v, _ in seq]) if is_mesh_list(seq) else np.asarray(seq)
         lo, hi = pts.reshape(-1, 3).min(0), pts.reshape(-1, 3).max(0)
         pl.reset_camera(bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]))
-        pl.camera.zoom(0.92)  # a margin around the extremes
+        pl.camera.zoom(zoom)
         meshes.append(mesh)
     pl.link_views()
     path = str(path)
@@ -212,8 +242,8 @@ def animate(
         for i, mesh in enumerate(meshes):
             if is_mesh_list(sequences[i]):
                 mesh.copy_from(polydata(*sequences[i][t]))
-                continue
-            mesh.points = np.asarray(sequences[i][t], dtype=np.float32)
+            else:
+                mesh.points = np.asarray(sequences[i][t], dtype=np.float32)
             if scalars is not None and scalars[i] is not None:
                 mesh.point_data[name] = np.asarray(scalars[i][t])
         pl.render()

@@ -17,7 +17,14 @@ def test_demo_runs_every_stage(tmp_path, monkeypatch, capsys):
         assert step in out, step
     plys = sorted((tmp_path / "rollout").glob("frame_*.ply"))
     assert len(plys) == 8 and len(trimesh.load(plys[0]).faces) > 100
-    assert len(imageio.mimread(tmp_path / "rollout" / "rollout.gif")) == 8
+    frames = imageio.mimread(tmp_path / "rollout" / "rollout.gif")
+    assert len(frames) == 8 and frames[0].shape[0] > frames[0].shape[1] / 2  # two tall panels
+    assert (tmp_path / "rollout" / "rollout_error.png").stat().st_size > 5000
+    line = next(x for x in out.splitlines() if "mean distance to the true surface over" in x)
+    assert "Hold" in line and "Template" in line and line.count(" mm") == 3, line
+    last = out.strip().splitlines()[-2:]  # where the files are, and what to open next
+    assert "rollout.gif" in last[0] and "rollout_error.png" in last[0], last
+    assert "00_the_jiggling_body_dataset.ipynb" in last[1] and "make lab" in last[1], last
 
 
 def test_evaluate_command_in_fast_mode(tmp_path, monkeypatch, capsys):

@@ -107,7 +107,16 @@ def test_meshes_ply_and_animation(model, tiny, tmp_path):
         mesh = trimesh.load(p)
         assert len(mesh.faces) > 100
     gif = imageio.mimread(paths[-1])
-    assert len(gif) == 3 and gif[0].shape[1] == 2 * gif[0].shape[0]  # two panels side by side
+    assert len(gif) == 3 and gif[0].shape[:2] == (520, 2 * 460)  # two panels side by side
+    # the prediction is coloured by its distance to the truth (inferno: purples, bluer than
+    # green), the truth is not (skin: greener than blue)
+    rgb = gif[0][..., :3].astype(int)
+    purple = rgb[..., 2] > rgb[..., 1] + 20
+    assert purple[:, :460].sum() > 500 and purple[:, 460:].sum() == 0
+    with pytest.raises(ValueError, match="one surface per predicted frame"):
+        write_rollout(res, tmp_path, truth[:2], tiny.template("B").faces.numpy())
+    with pytest.raises(ValueError, match="truth needs faces"):
+        write_rollout(res, tmp_path, truth)
 
 
 # ------------------------------------------------------------------------- metrics

@@ -188,12 +188,13 @@ def test_rollout_twice_writes_the_same_meshes(root, run_dir, tmp_path, capsys):
             "--out", str(tmp_path), "--data-root", str(root)]  # fmt: skip
     assert cli(argv) == 0
     first = _files(tmp_path)
-    assert sorted(first) == ["frame_0010.ply", "frame_0011.ply", "frame_0012.ply", "rollout.gif"]
+    frames = ["frame_0010.ply", "frame_0011.ply", "frame_0012.ply"]
+    assert sorted(first) == [*frames, "rollout.gif", "rollout_error.png"]
     assert cli(argv) == 0
     assert _bytes(_files(tmp_path)) == _bytes(first)
     # a shorter rollout into the same folder leaves no frame of the longer one behind
     assert cli([*argv[:7], "--frames", "2", *argv[9:]]) == 0
-    assert sorted(_files(tmp_path)) == ["frame_0010.ply", "frame_0011.ply", "rollout.gif"]
+    assert sorted(_files(tmp_path)) == [*frames[:2], "rollout.gif", "rollout_error.png"]
 
 
 def test_demo_twice_writes_the_same_rollout(root, tmp_path, capsys):
@@ -202,7 +203,7 @@ def test_demo_twice_writes_the_same_rollout(root, tmp_path, capsys):
     first, meshes = capsys.readouterr().out, _files(tmp_path / "rollout")
     assert cli(argv) == 0
     second = capsys.readouterr().out
-    assert "[4/4] metrics" in second and len(meshes) == 8 + 1
+    assert "[4/4] metrics" in second and len(meshes) == 8 + 2  # the meshes, the GIF, the plot
     # the tiny model is trained again from scratch with the same seed: every number printed
     # and every mesh written are the same (its checkpoint differs only in the timings)
     assert [x for x in first.splitlines() if "done in" not in x] == [

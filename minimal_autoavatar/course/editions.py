@@ -16,7 +16,7 @@ from .. import settings
 from .notebooks import REPO, learner_notebook, strip_notebook
 
 EDITIONS = ("learner", "instructor")
-FIRST_NOTEBOOK = "00_the_jiggling_body_dataset.ipynb"
+FIRST_NOTEBOOK = settings.FIRST_NOTEBOOK
 # what a class needs beside the notebooks: the packages, method, world and geometry (the checks
 # compare with the package's reference functions), the environment and the start command
 _KIT_FILES = ("pyproject.toml", "environment.yml", "Makefile", "binder/environment.yml",
