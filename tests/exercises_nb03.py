@@ -5,7 +5,13 @@ from __future__ import annotations
 
 import torch
 
-from minimal_autoavatar.decoder import neighbour_features, weighted_pooling
+from minimal_autoavatar.course.exercises import check_decode
+from minimal_autoavatar.decoder import (
+    knn,
+    neighbour_fade,
+    neighbour_features,
+    positional_encoding,
+)
 
 
 def _gather(x, idx):  # x (..., V, D) at idx (..., N, k), by plain indexing
@@ -45,26 +51,93 @@ def _nf_vertex_index_mixup(q, verts, normals, idx):  # the normal of the nearest
     return d, torch.nan_to_num((x * n0).sum(-1) / d)
 
 
-def _pool_wrong_axis(features, logits):  # softmax over the queries, not the neighbours
-    return (torch.softmax(logits, dim=-2)[..., None] * features).sum(-2)
+def _decode(net, q, Z, verts, normals, knn_idx, *, vertex_idx=True, all_vertices=False,
+            fade="ln", radius_of=None, axis=-1, stable=True, z_mixed=False, z_frame0=False,
+            head_first=False):  # fmt: skip
+    """The decoder written out (a correct answer with the defaults), and one mistake each."""
+    k, F = net.config.k, net.config.pos_freqs
+    fading = net.config.fade if fade != "always" else True
+    fading = fading and fade != "none"
+    m = k + 1 if fading and radius_of is None else k
+    if all_vertices:  # the k nearest of every vertex, not of the subsample
+        _, idx = knn(q, verts, m)
+    else:
+        _, sub = knn(q, verts[..., knn_idx, :], m)
+        idx = knn_idx[sub] if vertex_idx else sub
+    d, c = neighbour_features(q, verts, normals, idx)
+    if fading:
+        radius = d[..., k] if radius_of is None else d[..., radius_of]
+        phi = neighbour_fade(d[..., :k], radius)
+    idx, d, c = idx[..., :k], d[..., :k], c[..., :k]
+    z_idx = idx
+    if z_mixed:  # the (N, k) indices flattened, then read back as (k, N) and transposed
+        z_idx = idx.reshape(*idx.shape[:-2], k, -1).transpose(-1, -2)
+    if z_frame0:  # vertex indices of every frame looked up in the first frame's features
+        z = Z.reshape(-1, Z.shape[-1])[z_idx]
+    else:
+        z = torch.take_along_dim(Z[..., None, :, :], z_idx[..., None], dim=-2)
+    pe = torch.cat((positional_encoding(d, F), positional_encoding(c, F)), -1)
+    e = net.point_mlp(torch.cat((z, pe), -1))
+    a = net.weight_logit(e)[..., 0]
+    if fading and fade in ("ln", "always"):
+        a = a + phi.log()
+    if stable:
+        w = torch.softmax(a, dim=axis)
+    else:
+        w = a.exp() / a.exp().sum(axis, keepdim=True)
+    if fading and fade == "unnormalised":
+        w = w * phi
+    if head_first:  # the head on every neighbour, the outputs averaged
+        return (w * net.head(e)[..., 0]).sum(-1)
+    return net.head((w[..., None] * e).sum(-2))[..., 0]
 
 
-def _pool_max(features, logits):  # PointNet's max pooling
-    return features.max(dim=-2).values
+def _decode_subsample_as_vertex(*a):  # the subsample's indices used as vertex indices
+    return _decode(*a, vertex_idx=False)
 
 
-def _pool_unnormalised(features, logits):  # exp(a) without dividing by the sum
-    return (logits.exp()[..., None] * features).sum(-2)
+def _decode_all_vertices(*a):  # the k nearest of all vertices, not of knn_idx
+    return _decode(*a, all_vertices=True)
 
 
-def _pool_naive_exp(features, logits):  # exp(a) / sum exp(a): overflows at a ~ 1000
-    w = logits.exp() / logits.exp().sum(-1, keepdim=True)
-    return (w[..., None] * features).sum(-2)
+def _decode_no_fade(*a):  # plain softmax(a) even with config.fade
+    return _decode(*a, fade="none")
 
 
-def _pool_sigmoid(features, logits):  # independent sigmoid weights, averaged
-    w = torch.sigmoid(logits)
-    return (w[..., None] * features).sum(-2) / logits.shape[-1]
+def _decode_always_fade(*a):  # the fade even where config.fade is False
+    return _decode(*a, fade="always")
+
+
+def _decode_fade_radius_kth(*a):  # k neighbours, the k-th as the fade's radius
+    return _decode(*a, radius_of=-1)
+
+
+def _decode_fade_not_renormalised(*a):  # softmax(a) phi, which no longer sums to 1
+    return _decode(*a, fade="unnormalised")
+
+
+def _decode_softmax_over_queries(*a):  # softmax over the N queries, not the k neighbours
+    return _decode(*a, axis=-2)
+
+
+def _decode_naive_softmax(*a):  # exp(a) / sum exp(a): NaN for logits around 1000
+    return _decode(*a, stable=False)
+
+
+def _decode_z_of_wrong_neighbour(*a):  # z gathered by indices reshaped in the wrong order
+    return _decode(*a, z_mixed=True)
+
+
+def _decode_z_of_frame_0(*a):  # Z flattened over frames: every frame reads frame 0's z
+    return _decode(*a, z_frame0=True)
+
+
+def _decode_head_per_neighbour(*a):  # the head before the pooling
+    return _decode(*a, head_first=True)
+
+
+def _decode_right(*a):  # the written-out decoder; must pass (tests its own mistakes' base)
+    return _decode(*a)
 
 
 CASES = {
@@ -73,8 +146,11 @@ CASES = {
         [_nf_unnormalised, _nf_wrong_sign, _nf_squared, _nf_nan_on_vertex,
          _nf_vertex_index_mixup],
     ),
-    "check_weighted_pooling": (
-        weighted_pooling,
-        [_pool_wrong_axis, _pool_max, _pool_unnormalised, _pool_naive_exp, _pool_sigmoid],
+    "check_decode": (
+        check_decode.reference,  # the package's SDFDecoder
+        [_decode_subsample_as_vertex, _decode_no_fade, _decode_fade_radius_kth,
+         _decode_softmax_over_queries, _decode_naive_softmax, _decode_z_of_wrong_neighbour,
+         _decode_z_of_frame_0, _decode_all_vertices, _decode_always_fade,
+         _decode_fade_not_renormalised, _decode_head_per_neighbour],
     ),
 }  # fmt: skip

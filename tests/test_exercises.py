@@ -103,9 +103,10 @@ def test_crash_is_reported_with_the_case():
     "name",
     [
         "check_oscillator_step",
+        "check_tissue_forcing",
         "check_joint_association_matrix",
         "check_neighbour_features",
-        "check_weighted_pooling",
+        "check_decode",
         "check_sdf_and_gradient",
         "check_igr_terms",
         "check_inside_fraction",

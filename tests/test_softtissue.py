@@ -127,6 +127,40 @@ def test_acceleration_by_central_differences():
     assert torch.equal(a[0], torch.zeros(12, 3)) and torch.equal(a[-1], torch.zeros(12, 3))
 
 
+def test_simulate_is_driven_by_the_forcing_of_exercise_0_3():
+    """The reference of Exercise 0.3 is the forcing `simulate` integrates, bit for bit, and
+    it is -gain (n . a) for a rigid motion at constant acceleration (0 at the two ends)."""
+    from minimal_autoavatar.course.exercises.nb00 import tissue_forcing
+
+    verts, faces = _sphere(2)
+    n = len(verts)
+    gain = np.random.default_rng(0).uniform(0.0, 1.0, n)
+    params = TissueParams(
+        omega=np.full(n, 2 * math.pi * 3.0),
+        zeta=np.full(n, 0.15),
+        gain=gain,
+        laplacian=uniform_laplacian(faces, n),
+        kappa=1e3,
+    )
+    t = torch.arange(60, dtype=torch.float64)[:, None] / FPS
+    hop = torch.stack((0.3 * t[:, 0], 0.1 * torch.sin(12 * t[:, 0]) ** 2, 0 * t[:, 0]), -1)
+    for dtype in (torch.float64, torch.float32):  # pose_template gives float32
+        x = _rigid_clip(verts, hop, angles=3.0 * t[:, 0] ** 2).to(dtype)
+        normals = _normals(x)
+        s = integrate_oscillators(tissue_forcing(x, normals, params.gain, FPS), params, FPS)
+        m = params.max_offset
+        driven = torch.from_numpy(m * np.tanh(s / m)).float()
+        assert torch.equal(simulate(x, normals, params, FPS), driven)
+        assert driven.abs().max() > 1e-3  # the clip does drive the tissue
+
+    acc = torch.tensor([0.0, -9.81, 2.0], dtype=torch.float64)
+    x = _rigid_clip(verts, 0.5 * acc * t**2)
+    normals = _normals(x)
+    want = -gain * (normals @ acc).numpy()
+    want[[0, -1]] = 0.0
+    assert np.allclose(tissue_forcing(x, normals, gain, FPS), want, atol=1e-6)
+
+
 def test_offsets_are_causal_and_history_dependent_on_a_sphere():
     verts, faces = _sphere()
     n = len(verts)

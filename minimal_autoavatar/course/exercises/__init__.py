@@ -27,13 +27,14 @@ CHECKS: list[str] = [
 POINTS: dict[str, int] = {
     "0.1": 2,  # quat_mul
     "0.2": 3,  # oscillator_step
+    "0.3": 3,  # tissue_forcing
     "1.1": 3,  # bracket_first_crossing
     "1.2": 3,  # refine_bracket
     "2.1": 2,  # pose_derivative
     "2.2": 2,  # joint_association_matrix
     "2.3": 3,  # splat_face
     "3.1": 3,  # neighbour_features
-    "3.2": 2,  # weighted_pooling
+    "3.2": 4,  # decode
     "4.1": 2,  # sdf_and_gradient
     "4.2": 3,  # igr_terms
     "5.1": 2,  # rollout_step
