@@ -140,8 +140,8 @@ _HINTS = {
     "tutorial": _NEIGHBOURS + "; the input of net.point_mlp is [z_j, PE(d_j), PE(c_j)] in this "
     "order, with F = net.config.pos_freqs.",
     "batch": "keep the leading (frame) dimensions: slice the last ones (d[..., :k], "
-    "verts[..., knn_idx, :]) and gather z_j from each frame's own Z (torch.gather or "
-    "torch.take_along_dim), not from frame 0.",
+    "verts[..., knn_idx, :]) and gather z_j from each frame's own Z (torch.gather along "
+    "the vertex axis), not from frame 0.",
 }
 
 
