@@ -24,19 +24,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import resource
 import time
 
 import results
 
 from minimal_autoavatar.evaluate import STAGES
 from minimal_autoavatar.pretrained import evaluate_shipped
-
-
-def cpu_seconds() -> float:
-    """CPU seconds of this process and of its finished children (the evaluation's workers)."""
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return time.process_time() + children.ru_utime + children.ru_stime
 
 
 def stage_table(seconds: dict, wall: float, cpu: float, jobs: int) -> str:
@@ -65,9 +58,9 @@ def main(argv=None) -> int:
         "--jobs", type=int, default=os.cpu_count(), help="rollouts at once (default: the cores)"
     )
     args = parser.parse_args(argv)
-    t0, c0 = time.perf_counter(), cpu_seconds()
+    t0, c0 = time.perf_counter(), results.cpu_seconds()
     result = evaluate_shipped(max_rollouts=args.max_rollouts, progress=True, jobs=args.jobs)
-    wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
+    wall, cpu = time.perf_counter() - t0, results.cpu_seconds() - c0
     table_a = result.tables(dynamics=False, metrics=("scan_mm",))
     table_b = result.tables(dynamics=False, metrics=("volume_scan",))
     dynamics = result.dynamics_table()

@@ -184,15 +184,9 @@ def judged_as_expected(reports, expected) -> dict[str, tuple[int, int]]:
     }
 
 
-def cpu_seconds() -> float:
-    """CPU seconds of this process and its finished children (the kernels, the workers)."""
-    import resource
-
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return time.process_time() + children.ru_utime + children.ru_stime
-
-
 def main() -> int:
+    from results import cpu_seconds  # beside this script; the kernels' time counts
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--notebooks", nargs="+", metavar="NN", help="default: all")
     parser.add_argument("--full", action="store_true", help="whole notebooks, not cut")

@@ -56,6 +56,15 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} thread{plural}"
 
 
+def cpu_seconds() -> float:
+    """CPU seconds of this process and of its finished children (worker processes, kernels),
+    for commands whose work runs outside the process that times it."""
+    import resource
+
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
 def write(name: str, table: str, command: str, wall: float, cpu: float) -> Path:
     """benchmarks/results/<name>.md: a provenance line, then ``table`` (Markdown).
 
