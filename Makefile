@@ -9,7 +9,11 @@
 #               (NOTEBOOKS="00 03" for some; needs a Chromium, see README); fast mode
 # and one for maintainers:
 #   make model      train the tutorial config and write the shipped model
-#   make baselines  the same for the two pose-only models of Table 1 (Pose, Pose+dPose)
+#   make baselines  the same for the baselines of Table 1 (Pose, Pose+dPose, PoseTCN, G-embed,
+#                   L-embed and the full model with the paper's inputs)
+#   make table1     the experiment: trains and exports every shipped model that is missing
+#                   (JOBS=2 at a time, one thread each), then `make evaluate`, whose cache
+#                   makes a re-run after adding a model cost that model's rollouts only
 #   make evaluate   every shipped model beside Template and Hold, both metrics of Table 1, the
 #                   rollouts on all cores: benchmarks/results/evaluate.md (Table 1 (a), copied
 #                   into README.md and benchmarks/RESULTS.md), evaluate_volume.md (b),
@@ -22,11 +26,17 @@ PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch>=2.2
 RESTART ?=
+JOBS ?= 2
+# every shipped model (pretrained.SHIPPED_NAMES), the longest to train first, so that JOBS=2
+# trainings at a time finish together
+SHIPPED := tutorial_lembed tutorial tutorial_gembed tutorial_pose tutorial_pose_dpose \
+	tutorial_posetcn tutorial_paper_inputs
+MODELS := minimal_autoavatar/models
 NOTEBOOKS ?=
 BIN := $(VENV)/bin
 TRAIN_FLAGS := $(if $(filter 1 yes true,$(RESTART)),--restart)
 
-.PHONY: setup data demo test test-lab model baselines evaluate lab
+.PHONY: setup data demo test test-lab model baselines table1 evaluate lab
 
 setup: $(VENV)/.installed
 
@@ -54,10 +64,19 @@ model: data
 	$(BIN)/python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
 
 baselines: data
-	for c in tutorial_pose tutorial_pose_dpose; do \
+	for c in $(filter-out tutorial,$(SHIPPED)); do \
 		$(BIN)/python -m minimal_autoavatar train --config $$c $(TRAIN_FLAGS) && \
 		$(BIN)/python -m minimal_autoavatar export-model runs/$$c/checkpoint.pt || exit 1; \
 	done
+
+# a missing shipped model: its training (resumed if interrupted) and export, on one thread
+$(MODELS)/%.pt:
+	OMP_NUM_THREADS=1 $(BIN)/python -m minimal_autoavatar train --config $* --quiet
+	OMP_NUM_THREADS=1 $(BIN)/python -m minimal_autoavatar export-model runs/$*/checkpoint.pt
+
+table1: data
+	$(MAKE) --no-print-directory -j$(JOBS) $(SHIPPED:%=$(MODELS)/%.pt)
+	$(MAKE) --no-print-directory evaluate
 
 evaluate: data
 	$(BIN)/python benchmarks/evaluate.py

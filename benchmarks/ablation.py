@@ -28,7 +28,7 @@ from pathlib import Path
 import results
 
 from data_synth.dataset import Dataset
-from minimal_autoavatar.evaluate import Reference, evaluate, static_history_effect
+from minimal_autoavatar.evaluate import Reference, evaluate, predictor_name, static_history_effect
 from minimal_autoavatar.losses import TUTORIAL_STAGE1
 from minimal_autoavatar.model import model_config
 from minimal_autoavatar.train import StageConfig, get_config, load_model, train
@@ -149,7 +149,7 @@ def main(argv=None) -> int:
         )
         for model, row in zip(models, rows, strict=True):
             r = evaluate([model], ds, subject, (split,), steps=steps, resolution=None)
-            v = model.config.variant
+            v = predictor_name(model)
             dyn = next(d for d in r.dynamics if d["predictor"] == v)
             lines.append(
                 f"| {row[0]} | {row[1]} | {row[2]:.0f} / {row[3]:.0f} | {split} | "

@@ -3,21 +3,25 @@
 Every shipped model (`pretrained.SHIPPED_NAMES`) with the fitted template (Template) and
 the last observed heights reposed (Hold), 1 to 30 rollout steps from every 20th frame of
 both evaluation splits of the tutorial data (`pretrained.evaluate_shipped`, meshes at
-128^3, nothing read from a cache, ``--jobs`` rollouts at once): (a) the mean
+128^3, ``--jobs`` rollouts at once, each model's rollouts kept in ``--cache``, so that a
+run after adding or retraining a model evaluates that model alone; ``--no-cache`` evaluates
+everything, for the timing of the whole): (a) the mean
 scan-to-prediction distance (the heights error against the true surface in parentheses)
 and (b) the mean squared error of the volume change against the scan (against the true
 surface), each with its noise floor (the true surface against the scan) and the paper's
 DFaust numbers beside; how the 8-step rollouts move (`evaluate.dynamics_stats`); and the
 seconds of every stage of the evaluation (`evaluate.STAGES`, summed over the processes).
 
-Writes benchmarks/results/evaluate.md (Table 1 (a), which README.md and
-benchmarks/RESULTS.md include), evaluate_volume.md (Table 1 (b)), evaluate_dynamics.md
-(how the rollouts move) and evaluate_stages.md (the seconds), the last three in
-RESULTS.md, and evaluate.png (each metric against the rollout length); ``make evaluate``
-runs it and copies the tables into the documents. ``--max-rollouts N`` (per split) prints
-the same for a quick look and writes nothing.
+Writes benchmarks/results/evaluate.md (Table 1 (a)), evaluate_volume.md (Table 1 (b)),
+evaluate_dynamics.md (how the rollouts move) and evaluate_stages.md (the seconds), all in
+benchmarks/RESULTS.md, evaluate_summary.md (the extrapolation split of (a) after 1, 8 and 30
+steps, in README.md), evaluate.png (each metric against the rollout length), evaluate.json (every
+row of the tables: `evaluate.Evaluation.load`) and evaluate_spot.json (the spot check,
+`pretrained.SPOT`: one rollout of every model in heights, which notebook 07 re-runs and
+compares); ``make evaluate`` runs it and copies the tables into the documents.
+``--max-rollouts N`` (per split) prints the same for a quick look and writes nothing.
 
-    python benchmarks/evaluate.py [--jobs N] [--max-rollouts N]
+    python benchmarks/evaluate.py [--jobs N] [--cache DIR | --no-cache] [--max-rollouts N]
 """
 
 from __future__ import annotations
@@ -25,14 +29,17 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 
 import results
 
 from minimal_autoavatar.evaluate import STAGES
-from minimal_autoavatar.pretrained import evaluate_shipped
+from minimal_autoavatar.pretrained import SPOT, evaluate_shipped
+
+CACHE = results.ROOT / "outputs" / "table1" / "cache"
 
 
-def stage_table(seconds: dict, wall: float, cpu: float, jobs: int) -> str:
+def stage_table(seconds: dict, wall: float, cpu: float, jobs: int, cached: bool) -> str:
     """Markdown: the seconds of each stage (summed over the ``jobs`` processes), and what no
     stage claims (starting the processes, loading the models and data, the tables)."""
     rows = [(stage, *seconds[stage]) for stage in STAGES]
@@ -41,7 +48,12 @@ def stage_table(seconds: dict, wall: float, cpu: float, jobs: int) -> str:
     rows.append(("the rest (starting the processes, loading the models and data)", *rest))
     lines = [
         f"Wall seconds summed over the {jobs} process{'es' * (jobs > 1)} that evaluated the "
-        f"rollouts at once (the run took {wall:.0f} s of wall time).",
+        f"rollouts at once (the run took {wall:.0f} s of wall time"
+        + (
+            "; rollouts evaluated before were read from the cache and cost nothing here)."
+            if cached
+            else ", nothing read from a cache)."
+        ),
         "",
         "| stage | wall (s) | CPU (s) | share |",
         "| --- | --- | --- | --- |",
@@ -51,28 +63,64 @@ def stage_table(seconds: dict, wall: float, cpu: float, jobs: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+SUMMARY_STEPS = (1, 8, 30)
+
+
+def summary_table(result, split: str = "extrapolation", steps=SUMMARY_STEPS) -> str:
+    """Markdown: Table 1 (a) on one split at a few rollout lengths, the scan-to-prediction
+    distance alone (the lowest of a column in bold), the noise floor and the paper's DFaust
+    numbers beside: the README's short form of evaluate.md."""
+    from minimal_autoavatar.evaluate import DFAUST, DFAUST_STEPS
+
+    names = result.predictors()
+    value = {(n, k): result.value(n, split, k) for n in names for k in steps}
+    best = {k: min(value[n, k] for n in names) for k in steps}
+    paper = DFAUST["scan_mm"][split]
+    head = [f"{k} step{'s' * (k > 1)}" for k in steps] + [f"DFaust {k}" for k in steps]
+    lines = [f"| {split}, mm | " + " | ".join(head) + " |", "| --- |" + " --- |" * len(head)]
+    for n in names:
+        cells = [f"**{value[n, k]:.2f}**" if value[n, k] == best[k] else f"{value[n, k]:.2f}"
+                 for k in steps]  # fmt: skip
+        ref = paper.get(n) or paper.get(n.removesuffix(" (paper inputs)"))
+        cells += [f"{ref[DFAUST_STEPS.index(k)]:.2f}" if ref else "" for k in steps]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    floor = [f"{result.value(names[0], split, k, 'floor_mm'):.2f}" for k in steps]
+    lines.append("| noise floor | " + " | ".join(floor + [""] * len(steps)) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--max-rollouts", type=int, default=None, help="per split; writes nothing")
     parser.add_argument(
         "--jobs", type=int, default=os.cpu_count(), help="rollouts at once (default: the cores)"
     )
+    parser.add_argument("--cache", type=Path, default=CACHE, help=f"default: {CACHE}")
+    parser.add_argument("--no-cache", action="store_true", help="evaluate everything again")
     args = parser.parse_args(argv)
+    cache = None if args.no_cache else args.cache
     t0, c0 = time.perf_counter(), results.cpu_seconds()
-    result = evaluate_shipped(max_rollouts=args.max_rollouts, progress=True, jobs=args.jobs)
+    result = evaluate_shipped(
+        max_rollouts=args.max_rollouts, progress=True, jobs=args.jobs, cache=cache
+    )
     wall, cpu = time.perf_counter() - t0, results.cpu_seconds() - c0
     table_a = result.tables(dynamics=False, metrics=("scan_mm",))
     table_b = result.tables(dynamics=False, metrics=("volume_scan",))
     dynamics = result.dynamics_table()
-    stages = stage_table(result.seconds, wall, cpu, args.jobs)
+    stages = stage_table(result.seconds, wall, cpu, args.jobs, cache is not None)
     print(table_a, table_b, dynamics, stages, sep="\n")
     if args.max_rollouts is None:
         command = "python benchmarks/evaluate.py"
         written = {"evaluate": table_a, "evaluate_volume": table_b,
-                   "evaluate_dynamics": dynamics, "evaluate_stages": stages}  # fmt: skip
+                   "evaluate_dynamics": dynamics, "evaluate_stages": stages,
+                   "evaluate_summary": summary_table(result)}  # fmt: skip
         for name, table in written.items():
             results.write(name, table, command, wall, cpu)
         print(f"wrote {result.plot(results.RESULTS / 'evaluate.png')}")
+        print(f"wrote {result.save(results.RESULTS / 'evaluate.json')}")
+        spot = evaluate_shipped(progress=True, jobs=args.jobs, cache=cache, **SPOT)
+        print(spot.markdown().split("\n\n")[0])
+        print(f"wrote {spot.save(results.RESULTS / 'evaluate_spot.json')}")
     return 0
 
 

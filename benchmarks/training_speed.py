@@ -30,10 +30,9 @@ from scipy.spatial import cKDTree
 
 from data_synth.dataset import Dataset
 from minimal_autoavatar import meshing
-from minimal_autoavatar.model import AutoAvatar
 from minimal_autoavatar.pretrained import load_tutorial_model
 from minimal_autoavatar.targets import scan_heights
-from minimal_autoavatar.train import Frames, get_config, training_step
+from minimal_autoavatar.train import Frames, build_model, get_config, training_step
 
 
 def _steal() -> tuple[int, int] | None:
@@ -49,7 +48,7 @@ def training(config_name: str, iterations: int, warmup: int) -> dict[int, list[f
     config = get_config(config_name)
     dataset = Dataset(config.dataset)
     torch.manual_seed(config.seed)
-    model = AutoAvatar(config.model, dataset.template(config.subject))
+    model = build_model(config.model, dataset.template(config.subject))
     frames = Frames(dataset, config.subject, model.history)
     g = torch.Generator().manual_seed(config.seed)
     times = {}

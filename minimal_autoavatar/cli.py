@@ -302,7 +302,9 @@ def _same_export(target: Path, state: dict, log_csv: Path) -> bool:
     keys = ("config", "stage", "iteration", "seconds", "dataset", "template", "code_version")
     if any(shipped.get(k) != state.get(k) for k in keys):
         return False
-    weights, exported = state["model"], shipped.get("model", {})
+    from .pretrained import shipped_weights
+
+    weights, exported = shipped_weights(state["model"]), shipped.get("model", {})
     if weights.keys() != exported.keys():
         return False
     if not all(torch.equal(weights[k], exported[k]) for k in weights):
@@ -386,6 +388,10 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--device", default="cpu", help="cpu, cuda or mps")
     t.add_argument("--out", type=Path, default=None, help="run folder (default runs/CONFIG)")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
+    t.add_argument(
+        "--quiet", action="store_true",
+        help="no progress bars: one line when it starts and one when it ends",
+    )  # fmt: skip
 
     r = sub.add_parser("rollout", help="roll a model out on a sequence; PLY meshes and a GIF")
     r.add_argument("--checkpoint", type=Path, default=None, help="default: the shipped model")
@@ -450,8 +456,14 @@ def _run(args) -> int:
         _check_device(args.device)
         checkpoint = (args.out or Path("runs") / args.config) / "checkpoint.pt"
         before = checkpoint.stat().st_mtime_ns if checkpoint.exists() else None
+        t0 = time.perf_counter()
+        if args.quiet:
+            print(f"training '{args.config}' ({checkpoint.parent}/log.csv shows its progress)")
         try:
-            path = train(args.config, args.out, args.device, args.data_root, args.restart)
+            path = train(
+                args.config, args.out, args.device, args.data_root, args.restart,
+                progress=not args.quiet,
+            )  # fmt: skip
         except KeyboardInterrupt:
             print(
                 f"interrupted: the same command resumes from the last checkpoint ({checkpoint})",
@@ -459,7 +471,8 @@ def _run(args) -> int:
             )
             return 130
         if path.stat().st_mtime_ns != before:  # trained (a finished run said so instead)
-            print(f"checkpoint: {path}")
+            minutes = (time.perf_counter() - t0) / 60
+            print(f"checkpoint: {path}" + (f" ({minutes:.1f} min)" if args.quiet else ""))
         return 0
     if args.command == "rollout":
         _check_device(args.device)

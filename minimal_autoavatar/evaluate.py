@@ -46,6 +46,7 @@ the Markdown and CSV tables and the plot; fast mode: fewer rollouts, coarser mes
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import importlib
 import inspect
@@ -62,6 +63,7 @@ import torch
 
 from data_synth.body import pose_template
 from minimal_autoavatar import model as model_module
+from minimal_autoavatar.embeddings import EmbeddingAvatar, fit_latents, rollout_latents
 from minimal_autoavatar.encoding import fill_missing_heights, missing_heights
 from minimal_autoavatar.metrics import (
     cube_offsets,
@@ -114,10 +116,14 @@ class Reference:
 
 
 def predictor_name(predictor) -> str:
-    """The name a predictor has in the tables: Template, Hold, Pose, Pose+dPose or Ours."""
+    """The name a predictor has in the tables: Template, Hold, Pose, Pose+dPose, PoseTCN,
+    Ours, or "Ours (paper inputs)" for the full model with the paper's inputs (T = 3 frames
+    of heights and poses, no skin acceleration; the tutorial's Ours has more)."""
     if isinstance(predictor, Reference):
         return predictor.kind.capitalize()
-    return predictor.config.variant
+    name, e = predictor.config.variant, predictor.config.encoder
+    paper = e.history == 3 and e.pose_history in (None, 3) and not e.with_skin_acceleration
+    return f"{name} (paper inputs)" if name == "Ours" and paper else name
 
 
 def true_heights(dataset, subject: str, motion: str, frames) -> torch.Tensor:
@@ -310,6 +316,14 @@ DFAUST = {
     },
 }
 DFAUST_STEPS = (1, 2, 4, 8, 16, 30)
+
+
+def _paper_row(paper: dict, name: str):
+    """The paper's numbers of a predictor (its Ours, with the paper's inputs, beside both of
+    ours), or None."""
+    return paper.get(name) or paper.get(name.removesuffix(" (paper inputs)"))
+
+
 # metric -> (its table's title, the oracle metric shown in parentheses, the value's format,
 # the axis label of `Evaluation.plot`)
 _TABLES = {
@@ -333,6 +347,24 @@ class Evaluation:
     steps: list[dict] = field(default_factory=list)
     dynamics: list[dict] = field(default_factory=list)
     seconds: dict = field(default_factory=dict)
+
+    def save(self, path: Path) -> Path:
+        """The tables as JSON at ``path`` (written beside it, then renamed into place)."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(dataclasses.asdict(self), indent=0) + "\n")
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: Path) -> Evaluation:
+        """The Evaluation `save` wrote."""
+        d = json.loads(Path(path).read_text())
+        return cls(steps=d["steps"], dynamics=d["dynamics"], seconds=d["seconds"])
+
+    def predictors(self) -> list[str]:
+        """The predictors of the tables, in their order."""
+        return list(dict.fromkeys(r["predictor"] for r in self.steps))
 
     def value(self, predictor: str, split: str, k: int, metric: str = "scan_mm") -> float:
         for r in self.steps:
@@ -417,7 +449,7 @@ class Evaluation:
                 r = cell.get((n, k))
                 text = "-" if r is None else f"{_fmt(form, r[metric])} ({_fmt(form, r[oracle])})"
                 cells.append(f"**{text}**" if r is not None and r[metric] == best[k] else text)
-            ref = paper.get(n)
+            ref = _paper_row(paper, n)
             cells += [_fmt(form, ref[DFAUST_STEPS.index(k)]) if ref else "" for k in shown]
             out.append(f"| {n} | " + " | ".join(cells) + " |")
         first = names[0]
@@ -463,7 +495,8 @@ class Evaluation:
                 ax.set_ylabel(_TABLES[metric][3])
                 ax.set_title(split)
         handles, labels = axes[0, 0].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8)
+        ncol = min(len(labels), 5)
+        fig.legend(handles, labels, loc="outside lower center", ncol=ncol, fontsize=8)
         path = Path(path)
         fig.savefig(path, dpi=110)
         plt.close(fig)
@@ -481,7 +514,7 @@ class Evaluation:
             for name in dict.fromkeys(r["predictor"] for r in self.steps if r["split"] == split):
                 row = {"split": split, "predictor": name}
                 row |= {f"{k} steps": cell.get((name, split, k), math.nan) for k in ks}
-                ref = paper.get(name)
+                ref = _paper_row(paper, name)
                 row |= {
                     f"DFaust {k} steps": ref[DFAUST_STEPS.index(k)] if ref else ""
                     for k in ks
@@ -522,6 +555,7 @@ def _fmt(form: str, x) -> str:
 
 STAGES = (
     "rollout",  # the learned models' steps: the encoder and the decoder
+    "code fit",  # G-embed's and L-embed's codes of the history (`embeddings.fit_latents`)
     "heights search",  # their observer-point search (`observer.signed_heights`)
     "meshing",  # marching cubes on the predicted SDF (`rollout.predicted_mesh`)
     "scan distance",  # scan to predicted and true surface (`metrics.scan_to_mesh_distance`)
@@ -548,15 +582,22 @@ def evaluation_version() -> str:
     return code_version({m: inspect.getsource(importlib.import_module(m)) for m in modules})
 
 
-def predictor_key(predictor) -> str:
-    """A hash of what a predictor predicts with: a reference's kind and template, a learned
-    model's config and every parameter and buffer (so a retrained model gets a new key)."""
+def predictor_key(predictor, code_fit: dict | None = None) -> str:
+    """A hash of what a predictor predicts with: a reference's kind and template; a learned
+    model's config, the code of its forward pass (`train.code_version` of its modules: a
+    baseline's own module is in its key only), every parameter and buffer (so a retrained
+    model gets a new key) and, for G-embed and L-embed, ``code_fit``."""
     h = hashlib.sha256()
     if isinstance(predictor, Reference):
         h.update(predictor.kind.encode())
         tensors = {"verts": predictor.template.verts, "faces": predictor.template.faces}
     else:
+        from minimal_autoavatar.train import code_version, forward_modules
+
         h.update(repr(predictor.config).encode())
+        h.update(code_version(modules=forward_modules(predictor.config)).encode())
+        if isinstance(predictor, EmbeddingAvatar):
+            h.update(repr(sorted(_code_fit(code_fit).items())).encode())
         tensors = {**dict(predictor.named_parameters()), **dict(predictor.named_buffers())}
     for name in sorted(tensors):
         t = tensors[name].detach().cpu().contiguous()
@@ -612,6 +653,7 @@ def rollout_predictor(
     probes: dict | None = None,
     clock: _Clock | None = None,
     heights_steps=None,
+    code_fit: dict | None = None,
 ) -> tuple[torch.Tensor, dict, dict]:
     """Frames start .. start + n_steps - 1 of ``seq`` predicted from the ground-truth heights
     of the frames before ``start`` alone.
@@ -619,7 +661,9 @@ def rollout_predictor(
     scan_h: (N, V) the sequence's heights on the raw scans (`targets.scan_heights`).
 
     predictor: a `Reference` or an `AutoAvatar` (pose-only models predict every frame from
-    its poses; the full model rolls out on its own heights, features of FROZEN_PARTS frozen).
+    its poses; the full model rolls out on its own heights, features of FROZEN_PARTS frozen;
+    G-embed and L-embed fit the codes of the T frames before ``start`` to their scans, then
+    roll out on their own codes).
     mesh_steps: the steps k (1-based) whose mesh to return, at ``resolution``. probes:
     {k: points (P, 3)} to test for inside at step k: the SDF's sign (a learned model) or the
     closed displaced template (`metrics.inside_closed_mesh`). clock: charged by `STAGES`.
@@ -627,6 +671,8 @@ def rollout_predictor(
     predicts only those and the steps of ``mesh_steps`` and ``probes``, and the full model
     searches for the heights of those alone when it feeds back its prior heights
     (`rollout.rollout`'s ``measure_frames``); the heights of the others are NaN.
+    code_fit: G-embed's and L-embed's fit of the history's codes, the keyword arguments
+    ``iterations`` and ``lr`` of `embeddings.fit_latents` (`pretrained.CODE_FIT`).
     Returns (heights (n_steps, V), {k: (verts, faces)}, {k: inside (P,) bool}).
     """
     probes, clock = probes or {}, clock or _Clock()
@@ -661,6 +707,19 @@ def rollout_predictor(
     model: AutoAvatar = predictor
     T = model.history
     wanted = set(range(1, n_steps + 1)) if heights_steps is None else set(heights_steps)
+    if isinstance(model, EmbeddingAvatar):  # the codes of the history fitted, then rolled out
+        with clock("code fit"):
+            fit = _code_fit(code_fit)
+            codes = fit_latents(model, seq, scan_h, range(start - T, start), **fit)
+        heights = torch.full((n_steps, model.template.num_verts), math.nan)
+        with clock("rollout"), torch.no_grad():
+            codes = rollout_latents(model, q, t, start, n_steps, codes)
+            for k in sorted(wanted | set(mesh_steps) | set(probes)):
+                pred = model.decode(codes[k - 1], q[start + k - 1], t[start + k - 1])
+                if k in wanted:
+                    heights[k - 1] = model.heights_from_prediction(pred).cpu()
+                measure(k, pred)
+        return heights, meshes, inside
     with clock("rollout"):
         if model.uses_heights:  # the autoregression: the model's own heights after step 1
             result = rollout(
@@ -678,6 +737,15 @@ def rollout_predictor(
                     heights[k - 1] = model.heights_from_prediction(pred).cpu()
                 measure(k, pred)
     return heights, meshes, inside
+
+
+def _code_fit(code_fit: dict | None) -> dict:
+    if not (isinstance(code_fit, dict) and set(code_fit) == {"iterations", "lr"}):
+        raise ValueError(
+            "G-embed and L-embed fit the codes of a rollout's history to its scans first: pass "
+            f"code_fit=dict(iterations=..., lr=...) (pretrained.CODE_FIT), got {code_fit!r}."
+        )
+    return code_fit
 
 
 class _Truth:
@@ -776,7 +844,7 @@ class _Truth:
         return self.cache / "references" / f"{self.subject}-{self.motion}-{frame}.npz"
 
 
-def _rollout_record(predictor, truth: _Truth, reach, volume: bool, resolution, soft) -> dict:
+def _rollout_record(predictor, truth: _Truth, reach, volume, resolution, soft, code_fit) -> dict:
     """One predictor on one rollout: {"rows": {k: metrics}, "dynamics": `dynamics_stats`},
     lengths in mm, volume errors as `metrics.volume_change_error`."""
     body = torch.from_numpy(truth.body)
@@ -786,7 +854,7 @@ def _rollout_record(predictor, truth: _Truth, reach, volume: bool, resolution, s
     h, meshes, inside = rollout_predictor(
         predictor, truth.seq, truth.scan_h, truth.start, truth.n_steps, resolution, mesh_steps,
         probes={k: truth.probes(k) for k in vol}, clock=truth.clock,
-        heights_steps=set(range(1, need + 1)) | set(reach),
+        heights_steps=set(range(1, need + 1)) | set(reach), code_fit=code_fit,
     )  # fmt: skip
     shape = truth.offsets.shape[:2]
     desc = {k: volume_descriptor(inside[k].reshape(shape)) for k in inside}
@@ -858,6 +926,7 @@ class _Context:
     volume: bool
     resolution: int | None
     folder: Path | None
+    code_fit: dict | None = None
     memo: dict = field(default_factory=dict)
 
     def paths(self, job: str) -> list[Path | None]:
@@ -877,7 +946,17 @@ def _evaluate_rollout(ctx: _Context, motion: str, start: int, n_steps: int, reac
     with _search_charged(clock):
         true = _cached(paths[0], _true_dynamics, truth, min(ctx.need, n_steps), ctx.soft)
         records = [
-            _cached(path, _rollout_record, p, truth, reach, ctx.volume, ctx.resolution, ctx.soft)
+            _cached(
+                path,
+                _rollout_record,
+                p,
+                truth,
+                reach,
+                ctx.volume,
+                ctx.resolution,
+                ctx.soft,
+                ctx.code_fit,
+            )  # fmt: skip
             for p, path in zip(ctx.predictors, paths[1:], strict=True)
         ]
     return true, records, clock.seconds
@@ -903,7 +982,8 @@ def _portable(predictor):
     model as (config, template, weights), since weight-normalised modules do not pickle."""
     if isinstance(predictor, Reference):
         return predictor
-    state = {k: v.detach().cpu() for k, v in predictor.state_dict().items()}
+    # (G-embed's and L-embed's training codes are not needed to predict)
+    state = {k: v.detach().cpu() for k, v in predictor.state_dict().items() if k != "latents"}
     return predictor.config, predictor.template, state
 
 
@@ -911,8 +991,10 @@ def _restored(portable):
     """The predictor `_portable` made portable, in eval mode on the CPU."""
     if isinstance(portable, Reference):
         return portable
+    from minimal_autoavatar.train import build_model
+
     config, template, state = portable
-    model = AutoAvatar(config, template)
+    model = build_model(config, template)
     model.load_state_dict(state)
     return model.eval()
 
@@ -951,6 +1033,7 @@ def evaluate(
     volume: bool = True,
     cache: str | Path | None = None,
     jobs: int = 1,
+    code_fit: dict | None = None,
 ) -> Evaluation:
     """All ``predictors`` on the same rollouts of ``subject``'s evaluation clips.
 
@@ -965,10 +1048,14 @@ def evaluate(
     dataset and these arguments: a second call computes only what is missing (a model that
     changed, a run that was interrupted). jobs: rollouts evaluated at once, each in its own
     process with 1/jobs of the torch threads (the results do not depend on it beyond float
-    rounding; 1: all in this process). Returns an `Evaluation`, its ``seconds`` by stage
+    rounding; 1: all in this process). code_fit: G-embed's and L-embed's fit of each
+    rollout's history codes (`rollout_predictor`; needed only when they are among the
+    predictors, part of their cache key). Returns an `Evaluation`, its ``seconds`` by stage
     summed over the processes.
     """
     names = [predictor_name(p) for p in predictors]
+    if any(isinstance(p, EmbeddingAvatar) for p in predictors):
+        _code_fit(code_fit)
     if len(set(names)) != len(names):
         raise ValueError(f"predictors must have distinct names, got {names}.")
     steps = tuple(sorted(steps))
@@ -988,8 +1075,10 @@ def evaluate(
     ctx = _Context(
         dataset, subject, list(predictors), names,
         # each model's weights hashed once, not once per rollout
-        [predictor_key(p) for p in predictors] if folder is not None else [None] * len(names),
+        [predictor_key(p, code_fit) for p in predictors] if folder is not None
+        else [None] * len(names),
         body, soft, cube_offsets(tpl.num_verts)[body.numpy()], need, volume, resolution, folder,
+        code_fit,
     )  # fmt: skip
     rollouts = []  # (split, motion, start, n_steps, reach)
     for split in splits:

@@ -1,10 +1,13 @@
 """The shipped models: how they are made, loaded and checked.
 
 ``minimal_autoavatar/models/<name>.pt`` is the training config ``<name>`` (`train.CONFIGS`)
-trained on this repository's tutorial dataset: ``tutorial``, the full model, and the two
-pose-only baselines of Table 1 trained at the same budget on the same data,
-``tutorial_pose`` and ``tutorial_pose_dpose`` (`SHIPPED_NAMES`). Each is made by two
-commands (``make model`` and ``make baselines`` run them):
+trained on this repository's tutorial dataset: ``tutorial``, the full model, and the
+baselines of Table 1 trained at about the same budget on the same data (`SHIPPED_NAMES`):
+the pose-only ``tutorial_pose``, ``tutorial_pose_dpose`` and ``tutorial_posetcn`` (PoseTCN,
+16 poses), the latent-space autoregressions ``tutorial_gembed`` and ``tutorial_lembed``
+(G-embed, L-embed: `embeddings`), and ``tutorial_paper_inputs``, the full model with the
+paper's inputs. Each is made by two commands (``make model``, ``make baselines`` and ``make
+table1`` run them):
 
     python -m minimal_autoavatar train --config tutorial
     python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
@@ -47,8 +50,11 @@ __all__ = [
     "SHIPPED",
     "SHIPPED_NAMES",
     "CHECK",
+    "CODE_FIT",
+    "SPOT",
     "shipped_path",
     "export_model",
+    "shipped_weights",
     "training_log",
     "load_shipped",
     "load_tutorial_model",
@@ -58,10 +64,26 @@ __all__ = [
 
 MODELS = Path(__file__).parent / "models"
 SHIPPED = MODELS / "tutorial.pt"
-SHIPPED_NAMES = ("tutorial", "tutorial_pose", "tutorial_pose_dpose")
+# the full model, then the others in the order of the paper's Table 1
+SHIPPED_NAMES = (
+    "tutorial",
+    "tutorial_pose",
+    "tutorial_pose_dpose",
+    "tutorial_posetcn",
+    "tutorial_gembed",
+    "tutorial_lembed",
+    "tutorial_paper_inputs",
+)
 # The quick evaluation stored at export and re-run by the tests.
 CHECK = dict(splits=("interpolation",), steps=(1,), resolution=64, max_rollouts=2)
 REPORT = dict(steps=(1, 8), resolution=128)  # the full table: `evaluate`
+# G-embed's and L-embed's test-time fit of each rollout's history codes (`evaluate.evaluate`'s
+# code_fit, `embeddings.fit_latents`): Adam's steps and learning rate
+CODE_FIT = dict(iterations=10, lr=3e-2)
+# One rollout of every shipped model, in heights alone (no meshes: a minute or two), that the
+# experiment records beside its tables so that notebook 07 can re-run it and compare
+SPOT = dict(splits=("extrapolation",), steps=(1, 2, 4, 8), resolution=None, volume=False,
+            max_rollouts=1)  # fmt: skip
 
 
 def shipped_path(name: str = "tutorial") -> Path:
@@ -87,7 +109,7 @@ def _throughput(log_csv: Path) -> dict:
 
 def _check(model, dataset, subject: str) -> dict:
     """The quick evaluation (`CHECK`): its scan and oracle errors after one step."""
-    row = evaluate([model], dataset, subject, **CHECK).steps[0]
+    row = evaluate([model], dataset, subject, code_fit=CODE_FIT, **CHECK).steps[0]
     return {"scan_mm": row["scan_mm"], "oracle_mm": row["oracle_mm"]}
 
 
@@ -107,7 +129,9 @@ def export_model(checkpoint, out=None, dataset_root=None, progress: bool = True)
     dataset = Dataset(config.dataset, root=dataset_root)
     model, _ = load_model(checkpoint, dataset)
     t0 = time.perf_counter()
-    report = evaluate([model], dataset, config.subject, progress=progress, **REPORT)
+    report = evaluate(
+        [model], dataset, config.subject, progress=progress, code_fit=CODE_FIT, **REPORT
+    )
     log_csv = Path(checkpoint).parent / "log.csv"
     metadata = {
         "made_by": [
@@ -127,6 +151,7 @@ def export_model(checkpoint, out=None, dataset_root=None, progress: bool = True)
         "date": time.strftime("%Y-%m-%d"),
     }
     shipped = {k: v for k, v in state.items() if k not in ("optimizer", "generator")}
+    shipped["model"] = shipped_weights(state["model"])
     shipped.update(format=CHECKPOINT_FORMAT, metadata=metadata)
     save_checkpoint(out, shipped)
     info = {k: shipped[k] for k in ("config", "dataset", "template", "code_version", "metadata")}
@@ -141,6 +166,13 @@ def export_model(checkpoint, out=None, dataset_root=None, progress: bool = True)
     return out
 
 
+def shipped_weights(weights: dict) -> dict:
+    """The weights a shipped model keeps: all but G-embed's and L-embed's codes of the
+    training frames (a test sequence gets its own codes, `embeddings.fit_latents`; L-embed's
+    are 220 MB)."""
+    return {k: v for k, v in weights.items() if k != "latents"}
+
+
 def training_log(model_path=SHIPPED) -> Path:
     """The log.csv of the run a shipped model came from (one row per iteration)."""
     model_path = Path(model_path)
@@ -153,8 +185,8 @@ def load_shipped(name: str = "tutorial", dataset=None, device: str = "cpu"):
     path = shipped_path(name)
     if not path.exists():
         raise CheckpointError(
-            f"{path} is missing: make it with `make model` (tutorial) or `make baselines` "
-            "(the pose-only models)."
+            f"{path} is missing: make it with `make model` (tutorial), `make baselines` (the "
+            "others) or `make table1` (every missing one, then Table 1)."
         )
     return load_model(path, dataset, device)
 
@@ -180,19 +212,24 @@ def evaluate_shipped(
     progress: bool = False,
     cache=None,
     jobs: int = 1,
+    splits=("interpolation", "extrapolation"),
+    volume: bool = True,
 ) -> Evaluation:
-    """Table 1 on the tutorial data: Template, Hold and every shipped model (the full one
-    last) on the same rollouts of both splits, both metrics (`evaluate.evaluate`, its
-    arguments; ``jobs`` rollouts at once)."""
+    """Table 1 on the tutorial data: Template, Hold and every shipped model (the baselines in
+    the paper's order, then the full model) on the same rollouts of both splits, both
+    metrics (`evaluate.evaluate`, its arguments; ``jobs`` rollouts at once). ``SPOT`` as
+    keyword arguments is the experiment's spot check."""
     from data_synth.dataset import Dataset
 
     dataset = dataset or Dataset("tutorial")
-    loaded = [load_shipped(name, dataset) for name in SHIPPED_NAMES]
+    shipped = {name: load_shipped(name, dataset) for name in SHIPPED_NAMES}
+    loaded = [shipped[name] for name in (*SHIPPED_NAMES[1:], SHIPPED_NAMES[0])]
     subject = loaded[0][1]["config"]["subject"]
     tpl = dataset.template(subject)
     models = [model for model, _ in loaded]
-    predictors = [Reference("template", tpl), Reference("hold", tpl), *models[::-1]]
+    predictors = [Reference("template", tpl), Reference("hold", tpl), *models]
     return evaluate(
-        predictors, dataset, subject, steps=steps, resolution=resolution,
-        max_rollouts=max_rollouts, progress=progress, cache=cache, jobs=jobs,
+        predictors, dataset, subject, splits=splits, steps=steps, resolution=resolution,
+        max_rollouts=max_rollouts, progress=progress, volume=volume, cache=cache, jobs=jobs,
+        code_fit=CODE_FIT,
     )  # fmt: skip

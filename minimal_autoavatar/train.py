@@ -25,8 +25,12 @@ learning rates of the paper for the ``paper`` config. Configurations (`CONFIGS`)
   histories corrupted by noise (`losses.history_noise`, HISTORY_NOISE); the prior heights
   on the model's own 6-step rollouts without noise; then the decoder alone, the encoder
   frozen, reading that prior back through the SDF (`losses.heights_loss`).
-* ``tutorial_pose``, ``tutorial_pose_dpose``: the pose-only baselines of Table 1, the same
-  recipe, budget and data (their shipped files sit beside the tutorial model).
+* ``tutorial_pose``, ``tutorial_pose_dpose``, ``tutorial_posetcn``, ``tutorial_gembed``,
+  ``tutorial_lembed``, ``tutorial_paper_inputs``: the other learned rows of Table 1 (Pose,
+  Pose+dPose, PoseTCN, G-embed, L-embed, and the full model with the paper's inputs), each a
+  configuration of the same encoder and decoder (`ARCHITECTURES`: `posetcn`, `embeddings`),
+  on the same data at about the same budget (their shipped files sit beside the tutorial
+  model; ``make table1`` trains whichever is missing).
 * ``paper``: the paper's sizes, point counts, iterations and learning rates, on the
   ``full`` dataset; for a GPU.
 
@@ -63,8 +67,15 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from data_synth.dataset import Dataset, Sequence
+from data_synth.dataset import PRESETS, Dataset, Sequence, splits
 from minimal_autoavatar.decoder import DecoderConfig
+from minimal_autoavatar.embeddings import (
+    EmbeddingAvatar,
+    EmbeddingConfig,
+    embedding_config,
+    frame_index,
+    latent_step_losses,
+)
 from minimal_autoavatar.encoding import EncoderConfig, missing_heights
 from minimal_autoavatar.losses import (
     STAGE1,
@@ -79,6 +90,7 @@ from minimal_autoavatar.losses import (
     sample_points,
 )
 from minimal_autoavatar.model import AutoAvatar, ModelConfig, model_config
+from minimal_autoavatar.posetcn import PoseTCNAvatar, PoseTCNConfig, posetcn_config
 from minimal_autoavatar.targets import scan_heights
 
 __all__ = [
@@ -87,6 +99,10 @@ __all__ = [
     "CONFIGS",
     "get_config",
     "FORWARD_MODULES",
+    "ARCHITECTURES",
+    "build_model",
+    "model_config_from_dict",
+    "forward_modules",
     "code_version",
     "Frames",
     "target_frames",
@@ -103,9 +119,10 @@ __all__ = [
 ]
 
 CHECKPOINT_FORMAT = 1
-LOSS_NAMES = ("L_s", "L_n", "L_igr", "L_o", "L_hp", "L_hs", "total")
-# What a stage can train on: Eq. (3), and the two terms of the heights loss (not in the paper)
-LOSSES = ("igr", "prior", "sdf")
+LOSS_NAMES = ("L_s", "L_n", "L_igr", "L_o", "L_hp", "L_hs", "L_z", "total")
+# What a stage can train on: Eq. (3), the two terms of the heights loss (not in the paper),
+# and, for G-embed and L-embed, the next code of the dynamics (`embeddings`)
+LOSSES = ("igr", "prior", "sdf", "latent")
 # The parts of the network (`model.AutoAvatar` attributes) a stage can leave untrained
 PARTS = ("encoder", "decoder")
 
@@ -123,7 +140,9 @@ class StageConfig:
     losses: which objectives the stage sums (`LOSSES`): "igr", Eq. (3) on the raw scan (the
         paper's, alone); "prior", `prior_heights_loss` (L_hp, the prior heights against the
         scan's heights: no decoder evaluated, the cheapest); "sdf", `heights_loss` (L_hs,
-        the SDF along the observer rays). The last two are not in the paper.
+        the SDF along the observer rays); the last two are not in the paper. For G-embed
+        and L-embed (`embeddings`), "prior" and "sdf" auto-decode every training frame
+        from its own code, and "latent" (alone) trains the dynamics on the codes (L_z).
     frozen: the parts of the network this stage does not train (`PARTS`): ("encoder",)
         trains the decoder alone, to read back the prior heights that the encoder learnt in
         the stages before without changing them (the encoder's features still feed it).
@@ -200,7 +219,7 @@ class TrainConfig:
             )
             for s in d.pop("stages")
         )
-        return cls(model=ModelConfig.from_dict(d.pop("model")), stages=stages, **d)
+        return cls(model=model_config_from_dict(d.pop("model")), stages=stages, **d)
 
 
 _TINY_MODEL = ModelConfig(
@@ -218,24 +237,46 @@ HISTORY_NOISE = 0.0015
 # predictor needs many frames to tell where the tissue is going, and more than 12 hardly help
 # (benchmarks/results/history_length.md)
 HEIGHTS_HISTORY = 12
+# G-embed's and L-embed's stages: the codes with the shape decoder (the prior heights, then
+# both heights losses), then the dynamics alone, which are cheap
+EMBED_ITERATIONS = (3000, 1000, 6000)
 
 
 def _tutorial(name: str, variant: str) -> TrainConfig:
     """The tutorial recipe for one Table 1 variant: the same data and about the same budget for
-    each. A pose-only model has no state to roll out: an own-rollout stage is six frames
-    per step to it, and a decoder stage with a frozen encoder leaves its encoder, which must
-    learn the whole offset from the template, short of training (that recipe put both
-    pose-only models farther from the scans than the bare template), so the pose-only
-    variants keep the recipe shipped before, whose later stages train encoder and decoder
-    together."""
+    each. "Ours" has the tutorial's inputs (below); "Ours (paper inputs)" the paper's (T = 3
+    frames of heights and poses, no skin acceleration), otherwise the same recipe, so that the
+    departure is a row of the table; "PoseTCN" is `posetcn` (16 poses); "G-embed" and
+    "L-embed" are `embeddings`, whose two phases share the budget: auto-decoding as the
+    pose-only recipe, then the dynamics. A pose-only model has no state to roll out: an
+    own-rollout stage is six frames per step to it, and a decoder stage with a frozen encoder
+    leaves its encoder, which must learn the whole offset from the template, short of
+    training (that recipe put both pose-only models farther from the scans than the bare
+    template), so the pose-only variants keep the recipe shipped before, whose later stages
+    train encoder and decoder together."""
     noise = HISTORY_NOISE
     # the full model: heights from HEIGHTS_HISTORY frames back, poses from the last 3 as in
     # the paper, and the template's acceleration along its normals (`encoding.EncoderConfig`)
     longer = dict(history=HEIGHTS_HISTORY, pose_history=3, with_skin_acceleration=True)
-    model = model_config(
-        variant, "tutorial", predict_change=True, fill_holes=True, feed_back_prior=True,
-        **(longer if variant == "Ours" else {}),
-    )  # fmt: skip
+    if variant == "PoseTCN":
+        model = posetcn_config("tutorial", predict_change=True, fill_holes=True)
+    elif variant in ("G-embed", "L-embed"):
+        kind = "global" if variant == "G-embed" else "local"
+        clips = [c for c in splits(PRESETS["tutorial"])["train"] if c.subject == "B"]
+        model = embedding_config(kind, clips, predict_change=True, fill_holes=True)
+        return TrainConfig(
+            name=name, dataset="tutorial", subject="B", model=model, checkpoint_every=500,
+            stages=(
+                StageConfig(EMBED_ITERATIONS[0], 3e-4, TUTORIAL_STAGE1, losses=("prior",)),
+                StageConfig(EMBED_ITERATIONS[1], 1e-4, TUTORIAL_STAGE1, losses=_HEIGHTS),
+                StageConfig(EMBED_ITERATIONS[2], 3e-4, TUTORIAL_STAGE1, losses=("latent",)),
+            ),
+        )  # fmt: skip
+    else:
+        model = model_config(
+            variant.removesuffix(" (paper inputs)"), "tutorial", predict_change=True,
+            fill_holes=True, feed_back_prior=True, **(longer if variant == "Ours" else {}),
+        )  # fmt: skip
     # each stage's learning rate is one that stays stable (at 1e-3 the tanh of the predicted
     # change saturated and never recovered)
     # the prior heights, one step from noisy histories: the change, and a pull back
@@ -277,6 +318,10 @@ CONFIGS: dict[str, TrainConfig] = {
     "tutorial": _tutorial("tutorial", "Ours"),
     "tutorial_pose": _tutorial("tutorial_pose", "Pose"),
     "tutorial_pose_dpose": _tutorial("tutorial_pose_dpose", "Pose+dPose"),
+    "tutorial_posetcn": _tutorial("tutorial_posetcn", "PoseTCN"),
+    "tutorial_paper_inputs": _tutorial("tutorial_paper_inputs", "Ours (paper inputs)"),
+    "tutorial_gembed": _tutorial("tutorial_gembed", "G-embed"),
+    "tutorial_lembed": _tutorial("tutorial_lembed", "L-embed"),
     "paper": TrainConfig(
         name="paper",
         dataset="full",
@@ -311,6 +356,46 @@ FORWARD_MODULES = (
     "geometry3d",
     "data_synth.body",
 )
+# The networks a config can describe: (its config class, the model class, the modules it adds
+# to FORWARD_MODULES), the most derived config class first. A baseline's own module is part of
+# its code version only, so adding a baseline leaves the other checkpoints valid.
+ARCHITECTURES = (
+    (PoseTCNConfig, PoseTCNAvatar, ("minimal_autoavatar.posetcn",)),
+    # the test-time fit of the history's codes (with the heights losses) is part of a rollout
+    (
+        EmbeddingConfig,
+        EmbeddingAvatar,
+        ("minimal_autoavatar.embeddings", "minimal_autoavatar.losses"),
+    ),
+    (ModelConfig, AutoAvatar, ()),
+)
+
+
+def _architecture(config) -> tuple:
+    for entry in ARCHITECTURES:
+        if isinstance(config, entry[0]):
+            return entry
+    raise TypeError(
+        f"config must be one of {[a[0].__name__ for a in ARCHITECTURES]}, got {type(config)}."
+    )
+
+
+def build_model(config: ModelConfig, template) -> AutoAvatar:
+    """The untrained network a model config describes (`ARCHITECTURES`), on the template."""
+    return _architecture(config)[1](config, template)
+
+
+def model_config_from_dict(d: dict) -> ModelConfig:
+    """The model config of ``config.to_dict()``: the architecture whose fields it has."""
+    for cls, _, _ in ARCHITECTURES:
+        if {f.name for f in dataclasses.fields(cls)} == set(d):
+            return cls.from_dict(d)
+    raise CheckpointError(f"no model architecture has the fields {sorted(d)}.")
+
+
+def forward_modules(config: ModelConfig) -> tuple[str, ...]:
+    """The modules whose code computes the forward pass of the model ``config`` describes."""
+    return FORWARD_MODULES + _architecture(config)[2]
 
 
 def _computation(source: str) -> str:
@@ -330,15 +415,17 @@ def _computation(source: str) -> str:
     return ast.dump(tree)
 
 
-def code_version(sources: dict[str, str] | None = None) -> str:
-    """A hash of what the modules of FORWARD_MODULES compute (`_computation`): a checkpoint
-    records it, and loading warns when it has changed since. A docstring, a comment or an
-    error message changes nothing; a change to a computation changes it.
+def code_version(
+    sources: dict[str, str] | None = None, modules: tuple[str, ...] = FORWARD_MODULES
+) -> str:
+    """A hash of what the modules of a model's forward pass compute (`_computation`): a
+    checkpoint records it, and loading warns when it has changed since. A docstring, a
+    comment or an error message changes nothing; a change to a computation changes it.
 
-    sources: {module: source text}, default the installed FORWARD_MODULES (a test passes
-    edited ones)."""
+    sources: {module: source text}, default the installed ``modules`` (FORWARD_MODULES, or
+    `forward_modules` of a model's config; a test passes edited ones)."""
     if sources is None:
-        sources = {m: inspect.getsource(importlib.import_module(m)) for m in FORWARD_MODULES}
+        sources = {m: inspect.getsource(importlib.import_module(m)) for m in modules}
     h = hashlib.sha256()
     for name in sorted(sources):
         h.update(f"{name}\n{_computation(sources[name])}\n".encode())
@@ -378,10 +465,13 @@ class Frames:
         self.sequences = {c.motion: dataset.sequence(subject, c.motion) for c in self.clips}
         self.scan_heights = {c.motion: scan_heights(dataset, subject, c.motion) for c in self.clips}
 
-    def pairs(self, rollout: int) -> list[tuple[str, int]]:
-        out = target_frames(self.clips, self.history, rollout)
+    def pairs(self, rollout: int, history: int | None = None) -> list[tuple[str, int]]:
+        """The target frames of a rollout of ``rollout`` steps after ``history`` frames
+        (default: the model's)."""
+        history = self.history if history is None else history
+        out = target_frames(self.clips, history, rollout)
         if not out:
-            raise ValueError(f"no clip is long enough for a history of {self.history} + {rollout}.")
+            raise ValueError(f"no clip is long enough for a history of {history} + {rollout}.")
         return out
 
     def sequence(self, motion: str) -> Sequence:
@@ -408,8 +498,13 @@ def training_step(
     the steps. Returns the dict of `LOSS_NAMES` (a term the stage does not use is 0), with
     ``total`` the sum to backpropagate.
     """
-    T = model.history
     device = model.knn_idx.device
+    if isinstance(model, EmbeddingAvatar):  # one frame: its own code, or the dynamics
+        terms = {k: torch.zeros((), device=device) for k in LOSS_NAMES}
+        terms.update(latent_step_losses(model, seq, scan_h, u, stage))
+        terms["total"] = terms["L_hp"] + terms["L_hs"] + terms["L_z"]
+        return terms
+    T = model.history
     c = model.config
     H = scan_h[u - T : u].to(device) if model.uses_heights else None
     if H is not None and stage.history_noise > 0:
@@ -454,6 +549,8 @@ def monitor_heights(model: AutoAvatar, dataset: Dataset, subject: str) -> dict[s
     back from the predicted SDF by the observer-point search, or the prior heights with
     ``ModelConfig.feed_back_prior``). The IGR losses can fall while this rises (the surface
     the observer search reads back is not the one the losses reward): the log shows it.
+    G-embed and L-embed: "train" alone, each frame decoded from its own learned code (a
+    held-out frame has none until `embeddings.fit_latents` fits one).
     """
     from minimal_autoavatar.model import FROZEN_PARTS
 
@@ -461,7 +558,8 @@ def monitor_heights(model: AutoAvatar, dataset: Dataset, subject: str) -> dict[s
     model.eval()
     body = ~model.template.part_mask(*FROZEN_PARTS).to(model.knn_idx.device)
     T, out = model.history, {}
-    for split in ("train", "interpolation"):
+    coded = isinstance(model, EmbeddingAvatar)
+    for split in ("train",) if coded else ("train", "interpolation"):
         pairs = target_frames(
             [c for c in dataset.splits[split] if c.subject == subject], T, rollout=1
         )
@@ -471,8 +569,13 @@ def monitor_heights(model: AutoAvatar, dataset: Dataset, subject: str) -> dict[s
             seq, scan_h = dataset.sequence(subject, motion), scan_heights(dataset, subject, motion)
             H = scan_h[u - T : u] if model.uses_heights else None
             with torch.no_grad():
-                pred = model.predict(H, seq.fit_quats[u - T : u + 1], seq.fit_trans[u - T : u + 1])
-                h = model.next_heights(pred).cpu()
+                if coded:
+                    code = model.latents[frame_index(model.config, motion, u)]
+                    pred = model.decode(code, seq.fit_quats[u], seq.fit_trans[u])
+                    h = model.heights_from_prediction(pred).cpu()
+                else:
+                    q, t = seq.fit_quats[u - T : u + 1], seq.fit_trans[u - T : u + 1]
+                    h = model.next_heights(model.predict(H, q, t)).cpu()
             target = scan_h[u]
             ok = body.cpu() & ~missing_heights(target, model.config.h_min)
             errs.append(float((h - target).abs()[ok].mean()))
@@ -539,16 +642,19 @@ def load_model(
     config = TrainConfig.from_dict(state["config"])
     if dataset is not None:
         _check_dataset(state, dataset, path)
-    if state["code_version"] != code_version():
+    now = code_version(modules=forward_modules(config.model))
+    if state["code_version"] != now:
         warnings.warn(
             f"{path} was written by code version {state['code_version']}, this is "
-            f"{code_version()}: the network code has changed since it was trained.",
+            f"{now}: the network code has changed since it was trained.",
             stacklevel=2,
         )
     from data_synth.body import build_template
 
     template = build_template(config.subject, state["template"]["size"])
-    model = AutoAvatar(config.model, template).to(device)
+    model = build_model(config.model, template).to(device)
+    if isinstance(model, EmbeddingAvatar) and "latents" in state["model"]:
+        model.init_latents()  # a training checkpoint: the codes of the training frames
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as err:
@@ -677,7 +783,7 @@ def _checkpoint_state(config, dataset, model, optimizer, generator, stage, itera
             "size": dataset.config.template_size,
             "num_verts": model.template.num_verts,
         },
-        "code_version": code_version(),
+        "code_version": code_version(modules=forward_modules(config.model)),
         "metadata": {},
     }
 
@@ -686,7 +792,7 @@ def _begin_stage(model: AutoAvatar, optimizer, stage: StageConfig) -> None:
     """The stage's learning rate, and its frozen parts out of the gradient (a part without
     a gradient is left as it is by Adam)."""
     for group in optimizer.param_groups:
-        group["lr"] = stage.lr
+        group["lr"] = stage.lr * group.get("lr_scale", 1.0)
     for part in PARTS:
         getattr(model, part).requires_grad_(part not in stage.frozen)
 
@@ -724,9 +830,14 @@ def train(
     ckpt_path = out / "checkpoint.pt"
     dataset = Dataset(config.dataset, root=dataset_root)
     generator = _seed_everything(config.seed)
-    model = AutoAvatar(config.model, dataset.template(config.subject)).to(torch.device(device))
+    model = build_model(config.model, dataset.template(config.subject)).to(torch.device(device))
     frames = Frames(dataset, config.subject, model.history)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.stages[0].lr)
+    groups = [{"params": list(model.parameters())}]
+    if isinstance(model, EmbeddingAvatar):  # the training frames' codes, at their own rate
+        model.init_latents(config.seed)
+        c = config.model
+        groups.append({"params": [model.latents], "lr_scale": c.latent_lr_scale})
+    optimizer = torch.optim.Adam(groups, lr=config.stages[0].lr)
     state = None if restart else _resumable(ckpt_path, config, dataset, torch.device(device))
     stage_index, done, elapsed = 0, 0, 0.0
     if state is not None:
@@ -758,7 +869,9 @@ def train(
     with _RunLog(out, keep) as log:
         while stage_index < len(config.stages):
             stage = config.stages[stage_index]
-            pairs = frames.pairs(stage.rollout)
+            # auto-decoding (G-embed, L-embed) trains every frame of the clips on its own code
+            coding = isinstance(model, EmbeddingAvatar) and "latent" not in stage.losses
+            pairs = frames.pairs(stage.rollout, 0 if coding else None)
             _begin_stage(model, optimizer, stage)
             bar = tqdm(
                 total=stage.iterations,

@@ -295,9 +295,11 @@ def test_evaluation_stages_add_up_over_the_processes():
     script = _script("evaluate")
     seconds = {s: (10.0 * (i + 1), 9.0 * (i + 1)) for i, s in enumerate(STAGES)}
     stages = sum(10.0 * (i + 1) for i in range(len(STAGES)))
-    for jobs in (1, 2):
-        table = script.stage_table(seconds, wall=300.0, cpu=500.0, jobs=jobs)
+    for jobs, cached in ((1, False), (2, True)):
+        table = script.stage_table(seconds, wall=300.0, cpu=500.0, jobs=jobs, cached=cached)
         assert f"the {jobs} process" in table.splitlines()[0]
+        said = "read from the cache" if cached else "nothing read from a cache"
+        assert said in table.splitlines()[0]
         rows = [line.split(" | ") for line in table.splitlines() if line.startswith("| ")][2:]
         walls = {r[0].lstrip("| "): float(r[1]) for r in rows}
         rest = "the rest (starting the processes, loading the models and data)"

@@ -198,7 +198,7 @@ def test_export_model_refuses_missing_unfinished_and_unnamed_runs(tiny_run, tmp_
          "is unfinished (stage 1 of 2, iteration 4): run the training to its end first"),
         ([str(tiny_run / "run" / "checkpoint.pt")],
          "the config 'tiny' of " + str(tiny_run / "run" / "checkpoint.pt") + " has no shipped "
-         "model (those are ['tutorial', 'tutorial_pose', 'tutorial_pose_dpose']): pass --out"),
+         f"model (those are {list(pretrained.SHIPPED_NAMES)}): pass --out"),
         ([str(tiny_run / "data" / "checkpoint.pt"), *out], "with manifest 0123456789abcdef"),
     ]  # fmt: skip
     for argv, expected in cases:

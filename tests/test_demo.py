@@ -34,17 +34,19 @@ def test_evaluate_command_in_fast_mode(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("AUTOAVATAR_FAST", "1")
     assert main(["evaluate", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    for name in ("| Template |", "| Hold |", "| Pose |", "| Pose+dPose |", "| Ours |"):
-        assert name in out, name
+    names = ("Template", "Hold", "Pose", "Pose+dPose", "PoseTCN", "G-embed", "L-embed",
+             "Ours (paper inputs)", "Ours")  # fmt: skip
+    for name in names:
+        assert f"| {name} |" in out, name
     md = (tmp_path / "evaluation.md").read_text()
     assert "**(a) mean scan-to-prediction distance" in md and "**(b) mean squared error" in md
     # a row per table and split, and one per split in the dynamics table
     assert md.count("| Ours |") == 2 * 2 + 2 and md.count("| Ours | interpolation |") == 1
     with (tmp_path / "steps.csv").open() as f:
-        assert len(f.readlines()) == 1 + 5 * 2 * 3  # 5 predictors, 2 splits, 3 lengths
+        assert len(f.readlines()) == 1 + 9 * 2 * 3  # 9 predictors, 2 splits, 3 lengths
     for name in ("table1a.csv", "table1b.csv"):
         with (tmp_path / name).open() as f:
-            assert len(f.readlines()) == 1 + 5 * 2  # a row per predictor and split
+            assert len(f.readlines()) == 1 + 9 * 2  # a row per predictor and split
     assert (tmp_path / "dynamics.csv").exists() and (tmp_path / "rollout_errors.png").exists()
     assert main(["evaluate", "--out", str(tmp_path)]) == 0
     again = capsys.readouterr().out

@@ -95,7 +95,8 @@ def test_evaluate_puts_every_predictor_side_by_side(tiny, model, tmp_path):
     e = evaluate([*refs, model], tiny, "B", ("extrapolation",), steps=(1, 2, 8), every=10,
                  resolution=32, volume=False)  # fmt: skip
     names = {r["predictor"] for r in e.steps}
-    assert names == {"Template", "Hold", "Ours"}
+    # the tiny model has the paper's inputs (T = 3 heights and poses, nothing else)
+    assert names == {"Template", "Hold", "Ours (paper inputs)"}
     for r in e.steps:
         assert r["n"] == 2  # rollouts from frames 10 and 20 of the 36-frame clip reach 8 steps
         assert 0 < r["floor_mm"] < 5 and r["floor_mm"] < r["scan_mm"]
@@ -108,7 +109,9 @@ def test_evaluate_puts_every_predictor_side_by_side(tiny, model, tmp_path):
     assert e.value("Template", "extrapolation", 1) > e.value("Hold", "extrapolation", 1)
     dyn = {r["predictor"]: r for r in e.dynamics}
     assert math.isnan(dyn["Hold"]["corr"]) and dyn["Hold"]["wobble_mm"] == 0
-    assert -1 <= dyn["true surface"]["corr"] <= 1 and not math.isnan(dyn["Ours"]["corr"])
+    assert -1 <= dyn["true surface"]["corr"] <= 1 and not math.isnan(
+        dyn["Ours (paper inputs)"]["corr"]
+    )
     md = e.markdown()
     assert "| Hold | extrapolation | 8 | 2 |" in md and "true surface" in md
     paths = e.write(tmp_path / "eval")
@@ -190,13 +193,14 @@ def test_volume_change_beside_its_floor_and_recomputed_by_hand(tiny, model, tmp_
     hold = Reference("hold", tpl)
     e = evaluate([hold, model], tiny, "B", ("extrapolation",), steps=(1, 2, 4), every=10,
                  resolution=None, max_rollouts=1)  # fmt: skip
-    for name in ("Hold", "Ours"):
+    ours = predictor_name(model)
+    for name in ("Hold", ours):
         assert math.isnan(e.value(name, "extrapolation", 1, "volume_scan"))
         for k in (2, 4):
             for m in ("volume_scan", "volume_true", "volume_floor"):
                 assert 0 < e.value(name, "extrapolation", k, m) < 0.1, (name, k, m)
     for k in (2, 4):  # the floor is the true surface's error against the scan: one per step
-        floors = {e.value(n, "extrapolation", k, "volume_floor") for n in ("Hold", "Ours")}
+        floors = {e.value(n, "extrapolation", k, "volume_floor") for n in ("Hold", ours)}
         assert len(floors) == 1
     clip = tiny.splits["extrapolation"][0]
     a = clip.start + 10  # the first rollout
@@ -223,7 +227,7 @@ def test_volume_change_beside_its_floor_and_recomputed_by_hand(tiny, model, tmp_
     assert "**(b) mean squared error of the volume change" in paths[0].read_text()
     with paths[2].open() as f:  # Table 1 (b) as the paper lays it out
         table = list(csv.DictReader(f))
-    assert [r["predictor"] for r in table] == ["Hold", "Ours"]
+    assert [r["predictor"] for r in table] == ["Hold", "Ours (paper inputs)"]
     assert list(table[1])[2:] == ["2 steps", "4 steps", "DFaust 2 steps", "DFaust 4 steps"]
     assert float(table[0]["2 steps"]) == pytest.approx(e.value("Hold", "extrapolation", 2,
                                                                 "volume_scan"))  # fmt: skip

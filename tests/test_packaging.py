@@ -167,3 +167,14 @@ def test_the_package_builds_without_a_warning_and_installs(tmp_path):
         capture_output=True, text=True, check=True, cwd=tmp_path,
     )  # fmt: skip
     assert meta.stdout.strip() == "MIT"
+
+
+def test_the_makefile_trains_every_shipped_model():
+    """`make table1` and `make baselines` train the models `pretrained.SHIPPED_NAMES` lists."""
+    from minimal_autoavatar.pretrained import SHIPPED_NAMES
+
+    make = (ROOT / "Makefile").read_text()
+    listed = re.search(r"^SHIPPED := ((?:.*\\\n)*.*)$", make, re.M).group(1)
+    assert sorted(listed.replace("\\\n", " ").split()) == sorted(SHIPPED_NAMES)
+    table1 = make.split("\ntable1:", 1)[1].split("\n\n", 1)[0]
+    assert "$(SHIPPED:%=$(MODELS)/%.pt)" in table1 and "evaluate" in table1

@@ -13,7 +13,7 @@ import torch
 from data_synth.dataset import Dataset
 from minimal_autoavatar import pretrained as P
 from minimal_autoavatar.evaluate import Reference, evaluate, static_history_effect
-from minimal_autoavatar.train import CONFIGS, TrainConfig, code_version, read_log
+from minimal_autoavatar.train import CONFIGS, TrainConfig, code_version, forward_modules, read_log
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +31,7 @@ def shipped(tutorial):
 @pytest.mark.parametrize("name", P.SHIPPED_NAMES)
 def test_shipped_file_is_small_plain_data_of_its_config(name):
     path = P.shipped_path(name)
-    assert path.exists(), "make model / make baselines write it"
+    assert path.exists(), "make model / make baselines / make table1 write it"
     assert path.stat().st_size < 20 * 2**20
     state = torch.load(path, weights_only=True)
     assert "optimizer" not in state and "generator" not in state
@@ -39,7 +39,7 @@ def test_shipped_file_is_small_plain_data_of_its_config(name):
     assert info["metadata"] == json.loads(json.dumps(state["metadata"]))
     assert info["config"] == state["config"]
     assert TrainConfig.from_dict(state["config"]) == CONFIGS[name]
-    assert state["code_version"] == code_version(), (
+    assert state["code_version"] == code_version(modules=forward_modules(CONFIGS[name].model)), (
         "the network code changed since the shipped model was trained: retrain it (make model)"
     )
     rows = state["metadata"]["metrics"]["rows"]
@@ -65,11 +65,17 @@ def test_missing_shipped_model_says_how_to_make_it(monkeypatch, tmp_path):
         P.shipped_path("huge")
 
 
+# the shipped models whose rollouts cost no test-time fit (G-embed and L-embed fit the codes of
+# every rollout's history first: notebook 07 re-runs them, beside the recorded Table 1)
+SIDE_BY_SIDE = ("tutorial", "tutorial_pose", "tutorial_pose_dpose", "tutorial_posetcn",
+                "tutorial_paper_inputs")  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def side_by_side(tutorial, shipped):
-    """Hold and the three shipped models in heights space (no meshes: a minute), both splits."""
+    """Hold and five shipped models in heights space (no meshes: a minute), both splits."""
     tpl = tutorial.template("B")
-    models = [shipped[n][0] for n in P.SHIPPED_NAMES]
+    models = [shipped[n][0] for n in SIDE_BY_SIDE]
     return evaluate([Reference("hold", tpl), *models], tutorial, "B", steps=(1, 2, 4, 8),
                     resolution=None, volume=False)  # fmt: skip
 
@@ -85,12 +91,12 @@ def test_full_model_beats_hold(side_by_side, split, k):
 
 def test_full_model_beats_the_pose_only_models(side_by_side):
     """After 1 to 8 steps, on both splits, the full model's heights are closer to the scan's
-    and to the true surface's than those of Pose and Pose+dPose."""
+    and to the true surface's than those of Pose, Pose+dPose and PoseTCN."""
     for split in ("interpolation", "extrapolation"):
         for k in (1, 2, 4, 8):
             for metric in ("heights_mm", "oracle_mm"):
                 ours = side_by_side.value("Ours", split, k, metric)
-                for pose in ("Pose", "Pose+dPose"):
+                for pose in ("Pose", "Pose+dPose", "PoseTCN"):
                     assert ours < side_by_side.value(pose, split, k, metric), (split, k, pose)
 
 
@@ -118,6 +124,20 @@ def test_full_model_follows_the_soft_tissue_better_than_pose_alone(side_by_side)
     for split in ("interpolation", "extrapolation"):
         pose = max(corr["Pose", split], corr["Pose+dPose", split])
         assert corr["Ours", split] > pose + 0.2, (split, corr)
+
+
+def test_the_tutorials_inputs_beat_the_papers_over_longer_rollouts(side_by_side):
+    """The departure of the tutorial's inputs (12 frames of heights and the skin's
+    acceleration) is measured by its own row: after one step both full models are within
+    10 % of each other; after 8 steps the tutorial's is closer to the true surface on both
+    splits (Table 1 in benchmarks/results/evaluate.md has every length)."""
+    for split in ("interpolation", "extrapolation"):
+        ours, paper = (side_by_side.value(n, split, 1, "oracle_mm") for n in
+                       ("Ours", "Ours (paper inputs)"))  # fmt: skip
+        assert abs(ours - paper) <= 0.1 * paper, (split, ours, paper)
+        ours, paper = (side_by_side.value(n, split, 8, "oracle_mm") for n in
+                       ("Ours", "Ours (paper inputs)"))  # fmt: skip
+        assert ours < paper, (split, ours, paper)
 
 
 def test_full_model_correlates_with_the_soft_tissue(side_by_side):

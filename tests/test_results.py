@@ -34,7 +34,8 @@ def test_include_blocks_are_the_files_they_name(name):
 
 def test_every_generated_table_names_the_command_that_wrote_it():
     files = sorted(results.RESULTS.glob("*.md"))
-    made = {"ablation", "evaluate", "evaluate_volume", "evaluate_dynamics", "evaluate_stages"}
+    made = {"ablation", "evaluate", "evaluate_volume", "evaluate_dynamics", "evaluate_stages",
+            "evaluate_summary"}  # fmt: skip
     assert {p.stem for p in files} >= made | {"history_length"}
     included = "".join((ROOT / d).read_text() for d in results.DOCUMENTS)
     for path in files:

@@ -180,7 +180,7 @@ def test_mismatches_are_refused_with_a_message(run, tiny, tmp_path, monkeypatch)
     with pytest.raises(TR.CheckpointError, match="manifest 0123456789abcdef"):
         TR.load_model(path, tiny)
     monkeypatch.undo()
-    monkeypatch.setattr(TR, "code_version", lambda: "0.0.0+changed")
+    monkeypatch.setattr(TR, "code_version", lambda *args, **kwargs: "0.0.0+changed")
     with pytest.warns(UserWarning, match="network code has changed"):
         TR.load_model(path, tiny)
     with pytest.raises(TR.CheckpointError, match="no checkpoint at"):

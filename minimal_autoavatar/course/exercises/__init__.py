@@ -5,7 +5,7 @@ cases and explains the first disagreement (see :mod:`._harness`). The checks of
 notebook NN live in ``nbNN.py``.
 """
 
-from . import nb00, nb01, nb02, nb03, nb04, nb05, nb06
+from . import nb00, nb01, nb02, nb03, nb04, nb05, nb06, nb07
 from ._harness import Case, ExerciseFailed, run_cases, yours_or_reference
 from .nb00 import *  # noqa: F403
 from .nb01 import *  # noqa: F403
@@ -14,9 +14,10 @@ from .nb03 import *  # noqa: F403
 from .nb04 import *  # noqa: F403
 from .nb05 import *  # noqa: F403
 from .nb06 import *  # noqa: F403
+from .nb07 import *  # noqa: F403
 
 CHECKS: list[str] = [
-    name for module in (nb00, nb01, nb02, nb03, nb04, nb05, nb06) for name in module.__all__
+    name for module in (nb00, nb01, nb02, nb03, nb04, nb05, nb06, nb07) for name in module.__all__
 ]
 
 # Points of each exercise, by its number in the notebooks (``# EXERCISE 1.2: ...``): what
@@ -41,5 +42,7 @@ POINTS: dict[str, int] = {
     "5.2": 2,  # target_frames
     "6.1": 2,  # inside_fraction
     "6.2": 2,  # volume_change_error
+    "7.1": 2,  # full_model_inputs
+    "7.2": 2,  # ranking
 }
 __all__ = ["Case", "ExerciseFailed", "run_cases", "yours_or_reference", "CHECKS", "POINTS", *CHECKS]

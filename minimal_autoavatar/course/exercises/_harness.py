@@ -97,12 +97,15 @@ def run_cases(
     atol: float = 1e-6,
     rtol: float = 1e-5,
     hint: str = "",
+    compare: Callable | None = None,
 ) -> None:
     """Run ``func`` and ``reference`` on every case; raise :class:`ExerciseFailed` on the
     first case where they differ, print a short success line otherwise.
 
     exercise: the exercise's number and name, e.g. ``"Exercise 0.1 (quat_mul)"``.
     hint: one sentence added to a failure message (a common cause of that mistake).
+    compare: ``compare(got, want)`` -> None when they agree, else (what differs, the expected
+        value, the value obtained) in words; default: values within ``atol`` and ``rtol``.
     """
     if not callable(func):
         raise TypeError(f"{exercise}: pass your function itself, got {type(func).__name__}.")
@@ -117,12 +120,17 @@ def run_cases(
                 f"{exercise}: your function raised {type(err).__name__} on the case "
                 f"'{case.name}': {err}"
             ) from err
-        msg = _compare(got, want, atol, rtol)
-        if msg:
+        if compare is None:
+            msg = _compare(got, want, atol, rtol)
+            difference = (msg, _describe(want), _describe(got)) if msg else None
+        else:
+            difference = compare(got, want)
+        if difference:
+            msg, expected, obtained = difference
             lines = [
                 f"{exercise}: wrong answer on the case '{case.name}': {msg}.",
-                f"  expected: {_describe(want)}",
-                f"  got:      {_describe(got)}",
+                f"  expected: {expected}",
+                f"  got:      {obtained}",
             ]
             if hint:
                 lines.append(f"  hint: {hint}")
