@@ -69,22 +69,21 @@ SUMMARY_STEPS = (1, 8, 30)
 def summary_table(result, split: str = "extrapolation", steps=SUMMARY_STEPS) -> str:
     """Markdown: Table 1 (a) on one split at a few rollout lengths, the scan-to-prediction
     distance alone (the lowest of a column in bold), the noise floor and the paper's DFaust
-    numbers beside: the README's short form of evaluate.md."""
-    from minimal_autoavatar.evaluate import DFAUST, DFAUST_STEPS
-
-    names = result.predictors()
-    value = {(n, k): result.value(n, split, k) for n in names for k in steps}
-    best = {k: min(value[n, k] for n in names) for k in steps}
-    paper = DFAUST["scan_mm"][split]
+    numbers beside (`Evaluation.wide`): the README's short form of evaluate.md."""
+    rows = [r for r in result.wide("scan_mm") if r["split"] == split]
+    best = {k: min(r[f"{k} steps"] for r in rows) for k in steps}
     head = [f"{k} step{'s' * (k > 1)}" for k in steps] + [f"DFaust {k}" for k in steps]
     lines = [f"| {split}, mm | " + " | ".join(head) + " |", "| --- |" + " --- |" * len(head)]
-    for n in names:
-        cells = [f"**{value[n, k]:.2f}**" if value[n, k] == best[k] else f"{value[n, k]:.2f}"
-                 for k in steps]  # fmt: skip
-        ref = paper.get(n) or paper.get(n.removesuffix(" (paper inputs)"))
-        cells += [f"{ref[DFAUST_STEPS.index(k)]:.2f}" if ref else "" for k in steps]
-        lines.append(f"| {n} | " + " | ".join(cells) + " |")
-    floor = [f"{result.value(names[0], split, k, 'floor_mm'):.2f}" for k in steps]
+    for r in rows:
+        cells = [
+            f"**{r[f'{k} steps']:.2f}**" if r[f"{k} steps"] == best[k] else f"{r[f'{k} steps']:.2f}"
+            for k in steps
+        ]
+        paper = [r[f"DFaust {k} steps"] for k in steps]
+        cells += [f"{v:.2f}" if v != "" else "" for v in paper]
+        lines.append(f"| {r['predictor']} | " + " | ".join(cells) + " |")
+    first = rows[0]["predictor"]
+    floor = [f"{result.value(first, split, k, 'floor_mm'):.2f}" for k in steps]
     lines.append("| noise floor | " + " | ".join(floor + [""] * len(steps)) + " |")
     return "\n".join(lines) + "\n"
 

@@ -711,31 +711,33 @@ def rollout_predictor(
         with clock("code fit"):
             fit = _code_fit(code_fit)
             codes = fit_latents(model, seq, scan_h, range(start - T, start), **fit)
-        heights = torch.full((n_steps, model.template.num_verts), math.nan)
-        with clock("rollout"), torch.no_grad():
+        with clock("rollout"):
             codes = rollout_latents(model, q, t, start, n_steps, codes)
-            for k in sorted(wanted | set(mesh_steps) | set(probes)):
-                pred = model.decode(codes[k - 1], q[start + k - 1], t[start + k - 1])
-                if k in wanted:
-                    heights[k - 1] = model.heights_from_prediction(pred).cpu()
-                measure(k, pred)
-        return heights, meshes, inside
-    with clock("rollout"):
-        if model.uses_heights:  # the autoregression: the model's own heights after step 1
+
+        def frame(a: int):  # frame a's SDF, decoded from its rolled-out code
+            return model.decode(codes[a - start], q[a], t[a])
+
+    elif model.uses_heights:  # the autoregression: the model's own heights after step 1
+        with clock("rollout"):
             result = rollout(
                 model, q, t, start, n_steps, scan_h[start - T : start],
                 callback=lambda frame, pred, _h: measure(frame - start + 1, pred),
                 measure_frames={start + k - 1 for k in wanted},
             )  # fmt: skip
-            return result.heights, meshes, inside
-        heights = torch.full((n_steps, model.template.num_verts), math.nan)
-        with torch.no_grad():
-            for k in sorted(wanted | set(mesh_steps) | set(probes)):
-                a = start + k - 1
-                pred = model.predict(None, q[a - T : a + 1], t[a - T : a + 1])
-                if k in wanted:
-                    heights[k - 1] = model.heights_from_prediction(pred).cpu()
-                measure(k, pred)
+        return result.heights, meshes, inside
+    else:  # a pose-only model: each frame from its own poses
+
+        def frame(a: int):
+            return model.predict(None, q[a - T : a + 1], t[a - T : a + 1])
+
+    # the frames whose heights, mesh or inside tests are asked for, one prediction each
+    heights = torch.full((n_steps, model.template.num_verts), math.nan)
+    with clock("rollout"), torch.no_grad():
+        for k in sorted(wanted | set(mesh_steps) | set(probes)):
+            pred = frame(start + k - 1)
+            if k in wanted:
+                heights[k - 1] = model.heights_from_prediction(pred).cpu()
+            measure(k, pred)
     return heights, meshes, inside
 
 
