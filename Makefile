@@ -1,5 +1,6 @@
 # Two entry points for a fresh machine (see README.md):
-#   make demo   set up .venv, build the tutorial dataset, run the tutorial pipeline
+#   make demo   set up .venv (PyTorch and the package), build the sequences of the tutorial
+#               dataset it shows, roll the shipped model out beside the truth
 #   make test   set up .venv, build the tutorial dataset (the shipped model's data) if needed,
 #               run ruff, the unit tests, every notebook (twice) and the learner-notebook
 #               check, in fast mode
@@ -22,6 +23,7 @@
 # one resumes, and an export already made from the same checkpoint is kept; RESTART=1 trains
 # from scratch (and so exports again), e.g. make model RESTART=1.
 # TORCH picks the PyTorch wheel, e.g. make test TORCH=torch==2.13.0
+# Quiet by default (progress and results, not pip's or make's own lines); VERBOSE=1 shows all.
 PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch>=2.2
@@ -35,29 +37,40 @@ MODELS := minimal_autoavatar/models
 NOTEBOOKS ?=
 BIN := $(VENV)/bin
 TRAIN_FLAGS := $(if $(filter 1 yes true,$(RESTART)),--restart)
+VERBOSE ?=
+LOUD := $(filter 1 yes true,$(VERBOSE))
+Q := $(if $(LOUD),,@)
+PIP := $(BIN)/python -m pip install $(if $(LOUD),,--quiet --quiet)
 
-.PHONY: setup data demo test test-lab model baselines table1 evaluate lab
+.PHONY: setup setup-dev data demo test test-lab model baselines table1 evaluate lab
 
+# the package and PyTorch (what the demo needs), then the test tools
 setup: $(VENV)/.installed
+setup-dev: $(VENV)/.installed-dev
 
 $(VENV)/.installed: pyproject.toml
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --upgrade --quiet pip
-	$(BIN)/python -m pip install --quiet "$(TORCH)"
-	$(BIN)/python -m pip install --quiet -e ".[dev]"
-	touch $@
+	@echo "setup: $(VENV), PyTorch ($(TORCH)) and the package (about a minute the first time)"
+	$(Q)$(PYTHON) -m venv $(VENV)
+	$(Q)$(PIP) "$(TORCH)"
+	$(Q)$(PIP) -e .
+	$(Q)touch $@
+
+$(VENV)/.installed-dev: $(VENV)/.installed
+	@echo "setup: the test tools (the package's dev extras: pytest, nbclient, ipykernel, ruff)"
+	$(Q)$(PIP) -e ".[dev]"
+	$(Q)touch $@
 
 data: setup
-	$(BIN)/python -m data_synth build --preset tutorial --if-needed
-	$(BIN)/python -m minimal_autoavatar heights --preset tutorial
+	$(Q)$(BIN)/python -m data_synth build --preset tutorial --if-needed
+	$(Q)$(BIN)/python -m minimal_autoavatar heights --preset tutorial
 
 demo: setup
-	$(BIN)/python -m minimal_autoavatar demo
+	$(Q)$(BIN)/python -m minimal_autoavatar demo
 
-test: data
-	$(BIN)/python -m ruff check .
-	$(BIN)/python -m ruff format --check .
-	AUTOAVATAR_FAST=1 $(BIN)/python -m pytest tests
+test: data setup-dev
+	$(Q)$(BIN)/python -m ruff check .
+	$(Q)$(BIN)/python -m ruff format --check .
+	$(Q)AUTOAVATAR_FAST=1 $(BIN)/python -m pytest tests
 
 model: data
 	$(BIN)/python -m minimal_autoavatar train --config tutorial $(TRAIN_FLAGS)
@@ -82,11 +95,12 @@ evaluate: data
 	$(BIN)/python benchmarks/evaluate.py
 	$(BIN)/python benchmarks/results.py
 
-test-lab: data
-	$(BIN)/python -m pip install --quiet -e ".[dev,lab,browser]"
+test-lab: data setup-dev
+	$(Q)$(PIP) -e ".[dev,lab,browser]"
 	AUTOAVATAR_FAST=1 AUTOAVATAR_LAB_NOTEBOOKS="$(NOTEBOOKS)" $(BIN)/python -m pytest -m browser -s \
 		tests/test_lab_browser.py
 
-lab: data
-	$(BIN)/python -m pip install --quiet -e ".[dev,lab]"
+lab: data setup-dev
+	@echo "setup: the lab extras (JupyterLab, ipywidgets, anywidget, trame)"
+	$(Q)$(PIP) -e ".[dev,lab]"
 	$(BIN)/python -m jupyter lab notebooks/00_the_jiggling_body_dataset.ipynb

@@ -28,7 +28,10 @@ def _info(root: Path) -> int:
         if not (folder / "manifest.json").exists():
             print(f"  {preset:9s} not built  (python -m data_synth build --preset {preset})")
             continue
+        waiting = [p for p in problems if p.endswith(" is not built yet")]
         status = "ok" if not problems else "NEEDS REBUILD: " + "; ".join(problems)
+        if problems and len(waiting) == len(problems):  # a build in parts
+            status = f"ok, {len(waiting) // 2} sequence(s) not built yet (built when needed)"
         try:
             files = json.loads((folder / "manifest.json").read_text()).get("files", {})
             size = sum(f["bytes"] for f in files.values()) / 2**20
@@ -139,10 +142,9 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args) -> int:
     root = Path(args.root) if args.root else dataset.default_root()
     if args.command == "build":
-        problems = dataset.verify(args.preset, root) if args.if_needed else ["asked to build"]
-        if problems:
+        if not args.if_needed:
             dataset.build(args.preset, root)
-        else:
+        elif not dataset.repair(args.preset, root):  # only what is missing, stale or corrupt
             print(f"{args.preset}: up to date at {root / args.preset} (manifest verified)")
         return 0
     if args.command == "info":

@@ -21,8 +21,11 @@ Files: ``<root>/<preset>/<subject>/<motion>.npz``, ``<motion>.oracle.npz`` and
 ``<root>/<preset>/manifest.json`` (format version, config, seed, generator version,
 per-file sha256). The manifest is written last, so an interrupted build never looks
 complete; a file that is missing, truncated or corrupt is named, and only its sequence is
-rebuilt (`repair`). The root is, in order: the ``root`` argument, ``$AUTOAVATAR_DATA``,
-``data/`` in a source checkout, ``~/.cache/minimal-autoavatar``.
+rebuilt (`repair`). A dataset may be built in parts: ``Dataset(preset, sequences=[...])``
+builds (and checks) only the sequences it is given, the manifest lists the files built so
+far, and a later ``Dataset(preset)`` builds the rest, keeping them. The root is, in order:
+the ``root`` argument, ``$AUTOAVATAR_DATA``, ``data/`` in a source checkout,
+``~/.cache/minimal-autoavatar``.
 """
 
 from __future__ import annotations
@@ -346,6 +349,13 @@ def _usable_cores() -> int:
     return os.cpu_count() or 1
 
 
+def _default_workers(frames: int) -> int:
+    """Processes for a build of ``frames`` frames: one per usable core, or this process alone
+    for fewer than 300 (a worker's start, importing torch, costs about as much as 50 frames,
+    and the tiny preset's 288 are done in seconds)."""
+    return 1 if frames < 300 else _usable_cores()
+
+
 def _single_threaded(counter=None) -> None:
     """A worker's initializer: one thread for torch, and, where the system allows it, one
     core for the whole process. Embree (the ray casting) builds each scene with a thread
@@ -385,6 +395,24 @@ def _jobs(config: DatasetConfig) -> list[tuple[str, str]]:
     return [(s, m) for s in config.subjects for m in config.motions]
 
 
+def _sequences(config: DatasetConfig, sequences=None) -> list[tuple[str, str]]:
+    """The (subject, motion) pairs of ``sequences`` (default: every one of the preset), in
+    the preset's order, each checked to be one of the preset's."""
+    jobs = _jobs(config)
+    if sequences is None:
+        return jobs
+    asked = {tuple(pair) for pair in sequences}
+    unknown = sorted(asked - set(jobs))
+    if unknown or not asked:
+        raise ValueError(
+            "sequences must be (subject, motion) pairs of the preset: subjects "
+            f"{list(config.subjects)}, motions {list(config.motions)}; got "
+            + (f"{unknown}" if unknown else "none")
+            + "."
+        )
+    return [job for job in jobs if job in asked]
+
+
 def build(
     preset: str = "tutorial",
     root: str | Path | None = None,
@@ -396,27 +424,32 @@ def build(
 
     Deterministic: the same preset and code write byte-identical files, whatever the
     number of ``workers`` (processes; default: one per usable core, one for small presets).
-    only: (subject, motion) pairs to (re)generate, keeping the other files as they are
-    (`repair` passes the broken ones); default: every sequence.
+    only: (subject, motion) pairs to (re)generate, keeping the other files of the manifest
+    as they are (`repair` passes the broken ones and those not built yet); default: every
+    sequence. The manifest lists the sequences built, now or before.
     """
     config = get_config(preset)
     folder = Path(root or default_root()) / preset
     folder.mkdir(parents=True, exist_ok=True)
     manifest_path = folder / "manifest.json"
-    kept = {}
+    generator = generator_version()  # of the code that runs now, not of later edits
+    kept = {}  # the files of an earlier build of the same data, which `only` keeps
     if only is not None and manifest_path.exists():
-        kept = json.loads(manifest_path.read_text()).get("files", {})
+        with contextlib.suppress(json.JSONDecodeError):
+            old = json.loads(manifest_path.read_text())
+            same = (FORMAT_VERSION, config.to_json(), generator)
+            if (old.get("format_version"), old.get("config"), old.get("generator")) == same:
+                kept = old.get("files", {})
     manifest_path.unlink(missing_ok=True)  # incomplete until the new manifest is written
     t0 = time.perf_counter()
-    generator = generator_version()  # of the code that runs now, not of later edits
-    jobs = _jobs(config) if only is None else [j for j in _jobs(config) if j in set(only)]
+    jobs = _sequences(config, None if only is None else [tuple(j) for j in only])
     for subject in config.subjects:
         (folder / subject).mkdir(exist_ok=True)
     total = len(jobs) * config.n_frames
     # Sequences are independent: one process per core, each single-threaded (BLAS and
     # torch threads would only compete for the same cores). Small builds stay in-process.
     if workers is None:
-        workers = 1 if total < 1000 else _usable_cores()
+        workers = _default_workers(total)
     workers = max(1, min(workers, len(jobs)))
     threads = torch.get_num_threads()
     verb = "building" if only is None else "repairing"
@@ -453,15 +486,15 @@ def build(
                 for fut in as_completed(futures):
                     fut.result()
                     bar.update(config.n_frames)
-    files = {}
+    files = {}  # the sequences built now, and those kept (of a build in parts)
     written = {rel for job in jobs for rel in sequence_files(*job)}
     for job in _jobs(config):
         for rel in sequence_files(*job):
-            if rel in written or rel not in kept:
+            if rel in written:
                 files[rel] = {
                     "sha256": _sha256(folder / rel), "bytes": (folder / rel).stat().st_size
                 }  # fmt: skip
-            else:
+            elif rel in kept:
                 files[rel] = kept[rel]
     manifest = {
         "format_version": FORMAT_VERSION,
@@ -486,9 +519,14 @@ def build(
 # -------------------------------------------------------------------------- loading
 
 
-def _check(preset: str, root, check_hashes: bool) -> tuple[list[str], dict[str, str]]:
-    """(problems of the whole preset, {file: its problem}); both empty: ready to use."""
+def _check(
+    preset: str, root, check_hashes: bool, sequences=None
+) -> tuple[list[str], dict[str, str]]:
+    """(problems of the whole preset, {file: its problem}) for ``sequences`` (default: every
+    one); both empty: ready to use. A file of those sequences that the manifest does not list
+    is one not built yet (a build in parts)."""
     config = get_config(preset)
+    wanted = {rel for job in _sequences(config, sequences) for rel in sequence_files(*job)}
     folder = Path(root or default_root()) / preset
     path = folder / "manifest.json"
     if not path.exists():
@@ -508,9 +546,11 @@ def _check(preset: str, root, check_hashes: bool) -> tuple[list[str], dict[str, 
         problems.append("built by another version of data_synth (stale)")
     expected = {rel for job in _jobs(config) for rel in sequence_files(*job)}
     files = manifest.get("files", {})
-    if set(files) != expected:
-        problems.append("the manifest lists other files than the preset has")
-    return problems, check_files(folder, files, check_hashes)
+    if not set(files) <= expected:
+        problems.append("the manifest lists files that the preset does not have")
+    broken = {rel: f"{rel} is not built yet" for rel in sorted(wanted - set(files))}
+    listed = {rel: meta for rel, meta in files.items() if rel in wanted}
+    return problems, {**broken, **check_files(folder, listed, check_hashes)}
 
 
 def check_files(folder: Path, files: dict, check_hashes: bool = True) -> dict[str, str]:
@@ -529,30 +569,40 @@ def check_files(folder: Path, files: dict, check_hashes: bool = True) -> dict[st
     return broken
 
 
-def verify(preset: str, root: str | Path | None = None, check_hashes: bool = True) -> list[str]:
-    """Problems with a preset's files on disk (empty list: ready to use)."""
-    problems, broken = _check(preset, root, check_hashes)
+def verify(
+    preset: str, root: str | Path | None = None, check_hashes: bool = True, sequences=None
+) -> list[str]:
+    """Problems with a preset's files on disk, of ``sequences`` (default: every one; empty
+    list: ready to use)."""
+    problems, broken = _check(preset, root, check_hashes, sequences)
     return problems + list(broken.values())
 
 
-def repair(preset: str, root: str | Path | None = None, quiet: bool = False) -> list[str]:
-    """Make a preset's dataset usable, doing as little as possible: nothing when it verifies;
-    only the sequences with a missing, truncated or corrupt file when the rest of it is
-    sound; a full build otherwise. Returns the problems it found (empty: nothing done)."""
-    problems, broken = _check(preset, root, check_hashes=True)
+def repair(
+    preset: str, root: str | Path | None = None, quiet: bool = False, sequences=None
+) -> list[str]:
+    """Make a preset's dataset usable (its ``sequences``, default every one), doing as little
+    as possible: nothing when it verifies; only the sequences not built yet or with a
+    missing, truncated or corrupt file when the rest of it is sound; a fresh build of those
+    asked for otherwise. Returns the problems it found (empty: nothing done)."""
+    problems, broken = _check(preset, root, True, sequences)
+    config = get_config(preset)
     if problems:
         if not quiet:
             print(f"The '{preset}' dataset needs building ({problems[0]}); building it now.")
-        build(preset, root, quiet=quiet)
+        build(preset, root, quiet=quiet, only=None if sequences is None else sequences)
     elif broken:
-        config = get_config(preset)
         only = [j for j in _jobs(config) if any(f in broken for f in sequence_files(*j))]
-        if not quiet:
+        names = ", ".join(f"{s}/{m}" for s, m in only)
+        damaged = [p for p in broken.values() if not p.endswith(" is not built yet")]
+        if not quiet and damaged:
             print(
-                f"The '{preset}' dataset has {len(broken)} broken file(s) ("
-                + "; ".join(broken.values())
-                + f"); rebuilding {', '.join(f'{s}/{m}' for s, m in only)} only."
+                f"The '{preset}' dataset has {len(damaged)} broken file(s) ("
+                + "; ".join(damaged)
+                + f"); rebuilding {names} only."
             )
+        elif not quiet:
+            print(f"Building the {len(only)} sequence(s) of '{preset}' not built yet: {names}.")
         build(preset, root, quiet=quiet, only=only)
     return problems + list(broken.values())
 
@@ -630,12 +680,16 @@ class Dataset:
         root=None,
         build_if_needed: bool = True,
         check_hashes: bool = True,
+        sequences=None,
     ):
         self.config = get_config(preset)
         self.preset = preset
         self.root = Path(root or default_root())
         self.folder = self.root / preset
-        problems = verify(preset, self.root, check_hashes)
+        # the (subject, motion) pairs this object reads (default: all), the only ones checked
+        # and built: a program that needs two sequences waits for those two
+        self.sequences = _sequences(self.config, sequences)
+        problems = verify(preset, self.root, check_hashes, sequences)
         if problems:
             if not build_if_needed:
                 raise DatasetError(
@@ -644,7 +698,7 @@ class Dataset:
                     + f". Rebuild it with: python -m data_synth build --preset {preset}"
                     + (f" --root {self.root}" if root else "")
                 )
-            repair(preset, self.root)
+            repair(preset, self.root, sequences=sequences)
         self.splits = splits(self.config)
         self._cache: dict[tuple[str, str], Sequence] = {}
         self._oracle: dict[tuple[str, str], Oracle] = {}
@@ -653,8 +707,11 @@ class Dataset:
         c = self.config
         return (
             f"Dataset({self.preset!r}: {len(c.subjects)} subjects x {len(c.motions)} motions "
-            f"x {c.n_frames} frames at {c.fps:g} fps, at {self.folder})"
-        )
+            f"x {c.n_frames} frames at {c.fps:g} fps, at {self.folder}"
+            + ("" if self.sequences == _jobs(c) else
+               f"; opened for {', '.join(f'{s}/{m}' for s, m in self.sequences)}")
+            + ")"
+        )  # fmt: skip
 
     @cached_property
     def manifest_hash(self) -> str:
@@ -673,6 +730,12 @@ class Dataset:
             raise ValueError(
                 f"no sequence {subject}/{motion} in '{self.preset}': subjects "
                 f"{list(self.config.subjects)}, motions {list(self.config.motions)}."
+            )
+        if (subject, motion) not in self.sequences:
+            raise ValueError(
+                f"{subject}/{motion} is not among the sequences this Dataset was opened with "
+                f"({', '.join(f'{s}/{m}' for s, m in self.sequences)}): open "
+                f"Dataset({self.preset!r}) for every sequence, or pass it in sequences."
             )
 
     def sequence(self, subject: str, motion: str) -> Sequence:

@@ -47,29 +47,28 @@ def scan_table(ds: Dataset, frames_per_sequence: int = 4) -> str:
     cfg = ds.config.scanner
     no_holes = dataclasses.replace(cfg, hole_fraction=0.0)
     ratios, errors, outliers, kept, full, counts = [], [], [], [], [], []
-    for subject in ds.config.subjects:
+    for subject, motion in ds.sequences:
         faces = ds.template(subject).faces.numpy()
-        for motion in ds.config.motions:
-            seq = ds.sequence(subject, motion)
-            counts.append(seq.n_scan_points.numpy())
-            true = ds.true_surface(subject, motion).numpy()
-            picks = np.linspace(0, ds.config.n_frames - 1, frames_per_sequence).astype(int)
-            rngs = _frame_rngs(ds.config, subject, motion)
-            for f in picks:
-                scan = scan_mesh(true[f], faces, cfg, rngs[f])
-                err, depth = depth_errors(scan, true[f], faces)
-                ok = np.isfinite(err)
-                z = err[ok] / expected_depth_sigma(depth[ok], cfg)
-                out = np.abs(z) > OUTLIER_SIGMAS
-                outliers.append(out.mean())
-                # robust std of the inliers, in units of the configured sigma(z)
-                inl = z[~out]
-                ratios.append(1.4826 * np.median(np.abs(inl - np.median(inl))))
-                errors.append(np.abs(err[ok][~out]))
-                # the same frame without holes, from an unrelated draw of the other defects
-                again = scan_mesh(true[f], faces, no_holes, np.random.default_rng(int(f) + 1))
-                kept.append(len(scan.points))
-                full.append(len(again.points))
+        seq = ds.sequence(subject, motion)
+        counts.append(seq.n_scan_points.numpy())
+        true = ds.true_surface(subject, motion).numpy()
+        picks = np.linspace(0, ds.config.n_frames - 1, frames_per_sequence).astype(int)
+        rngs = _frame_rngs(ds.config, subject, motion)
+        for f in picks:
+            scan = scan_mesh(true[f], faces, cfg, rngs[f])
+            err, depth = depth_errors(scan, true[f], faces)
+            ok = np.isfinite(err)
+            z = err[ok] / expected_depth_sigma(depth[ok], cfg)
+            out = np.abs(z) > OUTLIER_SIGMAS
+            outliers.append(out.mean())
+            # robust std of the inliers, in units of the configured sigma(z)
+            inl = z[~out]
+            ratios.append(1.4826 * np.median(np.abs(inl - np.median(inl))))
+            errors.append(np.abs(err[ok][~out]))
+            # the same frame without holes, from an unrelated draw of the other defects
+            again = scan_mesh(true[f], faces, no_holes, np.random.default_rng(int(f) + 1))
+            kept.append(len(scan.points))
+            full.append(len(again.points))
     counts = np.concatenate(counts)
     errors = np.concatenate(errors) * 1000
     lost = 1.0 - np.sum(kept) / np.sum(full)
@@ -96,17 +95,16 @@ def dynamics_stats(ds: Dataset) -> dict[tuple[str, str, str], tuple[float, float
     """(subject, motion, region) -> (mean, 95th percentile, max) of |dynamic offset|, mm,
     over the frames of the sequence and the vertices of the region (membership > 0.5)."""
     out = {}
-    for subject in ds.config.subjects:
+    for subject, motion in ds.sequences:
         member = ds.template(subject).soft_regions.numpy() > 0.5
-        for motion in ds.config.motions:
-            s = np.abs(ds.oracle(subject, motion).dynamic_offsets.numpy()) * 1000
-            for r, region in enumerate(SOFT_REGIONS):
-                vals = s[:, member[:, r]]
-                out[subject, motion, region] = (
-                    float(vals.mean()),
-                    float(np.percentile(vals, 95)),
-                    float(vals.max()),
-                )
+        s = np.abs(ds.oracle(subject, motion).dynamic_offsets.numpy()) * 1000
+        for r, region in enumerate(SOFT_REGIONS):
+            vals = s[:, member[:, r]]
+            out[subject, motion, region] = (
+                float(vals.mean()),
+                float(np.percentile(vals, 95)),
+                float(vals.max()),
+            )
     return out
 
 
@@ -115,13 +113,12 @@ def dynamics_table(ds: Dataset) -> str:
     stats = dynamics_stats(ds)
     lines = ["Dynamic offsets |s|, mm: mean / 95th percentile / max per region"]
     lines.append("  " + f"{'subject/motion':22s}" + "".join(f"{r:>17s}" for r in SOFT_REGIONS))
-    for subject in ds.config.subjects:
-        for motion in ds.config.motions:
-            cells = "".join(
-                "{:>17s}".format("{:.1f}/{:.1f}/{:.1f}".format(*stats[subject, motion, r]))
-                for r in SOFT_REGIONS
-            )
-            lines.append(f"  {subject + '/' + motion:22s}{cells}")
+    for subject, motion in ds.sequences:
+        cells = "".join(
+            "{:>17s}".format("{:.1f}/{:.1f}/{:.1f}".format(*stats[subject, motion, r]))
+            for r in SOFT_REGIONS
+        )
+        lines.append(f"  {subject + '/' + motion:22s}{cells}")
     return "\n".join(lines)
 
 

@@ -75,6 +75,8 @@ def _rollout_and_write(
         history=scan_h[start - T : start],
         mesh_resolution=resolution,
         progress=True,
+        measure_frames=(),  # the meshes are what is shown (a model fed back its own heights
+        # measures them whatever this says)
     )
     tpl = ds.template(subject)
     truth, faces = ds.true_surface(subject, motion)[start : start + n].numpy(), tpl.faces.numpy()
@@ -125,7 +127,7 @@ def rollout_command(
             f"--start must be below {data.n_frames} (the frames of a '{config.dataset}' "
             f"sequence), got {start}."
         )
-    ds = Dataset(config.dataset, data_root)
+    ds = Dataset(config.dataset, data_root, sequences=[(config.subject, motion)])
     model, _ = load_model(checkpoint, ds, device)
     subject = config.subject
     start = max(start, model.history)
@@ -147,27 +149,51 @@ def _print_errors(errors: dict[str, np.ndarray]) -> None:
 
 def demo(out: Path, data_root: Path | None = None) -> int:
     from data_synth.dataset import Dataset
+    from data_synth.dataset import get_config as get_data_config
     from data_synth.stats import dynamics_table
 
     from .evaluate import Reference, evaluate
-    from .pretrained import check_shipped, load_tutorial_model
+    from .pretrained import check_sequences, check_shipped, load_tutorial_model
+    from .targets import scan_heights
     from .train import get_config, load_model, train
 
     t0 = time.perf_counter()
-    preset = "tiny" if fast_mode() else "tutorial"
-    print(f"[1/4] dataset '{preset}'")
-    ds = Dataset(preset, data_root)
+    preset, name = ("tiny", "tiny") if fast_mode() else ("tutorial", "tutorial")
+    subject = get_config(name).subject
+    motion = dict(get_data_config(preset).extrapolation_motion)[subject]
+    seconds = {}  # wall seconds of each step, printed at the end
+
+    def step(name: str, line: str) -> None:
+        now = time.perf_counter()
+        if seconds:
+            last = list(seconds)[-1]
+            seconds[last] = now - seconds[last]
+        seconds[name] = now
+        print(f"[{len(seconds)}/4] {line}")
+
+    step("dataset", f"dataset '{preset}'")
+    # The shipped model needs only the sequences the demo shows and checks (a model trained
+    # on the spot needs its training clips: all of them)
+    sequences = None if fast_mode() else [(subject, motion), *check_sequences(subject)]
+    ds = Dataset(preset, data_root, sequences=sequences)
     print(f"      {ds}")
     for split, clips in ds.splits.items():
         print(f"      {split:13s} {sum(c.n_frames for c in clips):5d} frames in {len(clips)} clips")
+    if sequences is not None:
+        print(
+            f"      the demo reads {len(sequences)} of its "
+            f"{len(ds.config.subjects) * len(ds.config.motions)} sequences; the notebooks (or "
+            "`make data`) build the others"
+        )
     print(dynamics_table(ds))
+    scan_heights(ds, subject, motion)  # the targets (computed once, cached beside the data)
 
     if fast_mode():
-        print("[2/4] fast mode: training the 'tiny' config on the spot (seconds)")
-        ckpt = train(get_config("tiny"), out / "run_tiny", dataset_root=data_root, restart=True)
+        step("model", "fast mode: training the 'tiny' config on the spot (seconds)")
+        ckpt = train(get_config(name), out / "run_tiny", dataset_root=data_root, restart=True)
         model, meta = load_model(ckpt, ds)
     else:
-        print("[2/4] the shipped tutorial model")
+        step("model", "the shipped tutorial model")
         model, meta = load_tutorial_model(ds)
         tr = meta["metadata"]["training"]
         print(
@@ -178,12 +204,9 @@ def demo(out: Path, data_root: Path | None = None) -> int:
                 for k, v in tr.items()
             )  # fmt: skip
         )
-    subject = get_config(meta["config"]["name"]).subject
-
-    motion = dict(ds.config.extrapolation_motion)[subject]
     n = 8 if fast_mode() else 40
     start = 10 if fast_mode() else 20
-    print(f"[3/4] rollout of {n} frames on the unseen motion {subject}/{motion}")
+    step("rollout", f"rollout of {n} frames on the unseen motion {subject}/{motion}")
     resolution = 64 if fast_mode() else 128
     paths, errors = _rollout_and_write(
         model, ds, subject, motion, start, n, resolution, out / "rollout"
@@ -191,7 +214,7 @@ def demo(out: Path, data_root: Path | None = None) -> int:
     print(f"      wrote {len(paths) - 2} PLY meshes, {paths[-2]} and {paths[-1]}")
     _print_errors(errors)
 
-    print("[4/4] metrics")
+    step("metrics", "metrics")
     if fast_mode():
         tpl = ds.template(subject)
         e = evaluate(
@@ -214,7 +237,12 @@ def demo(out: Path, data_root: Path | None = None) -> int:
             f"{measured['scan_mm']:.3f} mm; the full comparison: python -m minimal_autoavatar "
             "evaluate"
         )
-    print(f"done in {time.perf_counter() - t0:.0f} s.")
+    seconds["metrics"] = time.perf_counter() - seconds["metrics"]
+    print(
+        f"done in {time.perf_counter() - t0:.0f} s ("
+        + ", ".join(f"{name} {s:.0f} s" for name, s in seconds.items())
+        + ")."
+    )
     print(
         f"open {paths[-2]} (the prediction coloured by its distance to the true surface, beside "
         f"it) and {paths[-1]} (the mean distance per frame, beside Hold and Template).\n"

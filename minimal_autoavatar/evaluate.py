@@ -973,9 +973,9 @@ def _start_worker(state: dict, threads: int) -> None:
     from data_synth.dataset import Dataset
 
     torch.set_num_threads(threads)
-    preset, root = state.pop("dataset")
+    preset, root, sequences = state.pop("dataset")
     state["predictors"] = [_restored(p) for p in state["predictors"]]
-    dataset = Dataset(preset, root, build_if_needed=False, check_hashes=False)
+    dataset = Dataset(preset, root, False, check_hashes=False, sequences=sequences)
     _WORKER = _Context(dataset=dataset, **state)
 
 
@@ -1020,6 +1020,27 @@ def _search_charged(clock: _Clock):
         yield
     finally:
         model_module.signed_heights = original
+
+
+def rollout_plan(
+    clips: dict, subject: str, splits, steps, every: int = 20, max_rollouts: int | None = None
+) -> list[tuple[str, str, int, int, list[int]]]:
+    """The rollouts `evaluate` runs (its arguments; clips: ``Dataset.splits``, or
+    `data_synth.dataset.splits` of a preset's config, before its data exists): a list of
+    (split, motion, start, n_steps, the steps of ``steps`` it reaches)."""
+    steps = tuple(sorted(steps))
+    need = min(DYNAMICS_STEPS, steps[-1])
+    rollouts = []
+    for split in splits:
+        own = [c for c in clips[split] if c.subject == subject]
+        starts = [(c, a) for c in own for a in rollout_starts(c.start, c.stop, need, every)]
+        starts = starts[:max_rollouts] if max_rollouts is not None else starts
+        if not starts:
+            raise ValueError(f"no rollout of {need} steps fits in the {split} clips of {subject}.")
+        for clip, a in starts:
+            n_steps = min(steps[-1], clip.stop - a)
+            rollouts.append((split, clip.motion, a, n_steps, [k for k in steps if k <= n_steps]))
+    return rollouts
 
 
 def evaluate(
@@ -1082,16 +1103,7 @@ def evaluate(
         body, soft, cube_offsets(tpl.num_verts)[body.numpy()], need, volume, resolution, folder,
         code_fit,
     )  # fmt: skip
-    rollouts = []  # (split, motion, start, n_steps, reach)
-    for split in splits:
-        clips = [c for c in dataset.splits[split] if c.subject == subject]
-        starts = [(c, a) for c in clips for a in rollout_starts(c.start, c.stop, need, every)]
-        starts = starts[:max_rollouts] if max_rollouts is not None else starts
-        if not starts:
-            raise ValueError(f"no rollout of {need} steps fits in the {split} clips of {subject}.")
-        for clip, a in starts:
-            n_steps = min(steps[-1], clip.stop - a)
-            rollouts.append((split, clip.motion, a, n_steps, [k for k in steps if k <= n_steps]))
+    rollouts = rollout_plan(dataset.splits, subject, splits, steps, every, max_rollouts)
     done = _run_rollouts(ctx, rollouts, jobs, progress)
     seconds = {s: [0.0, 0.0] for s in STAGES}
     result = Evaluation()
@@ -1149,7 +1161,8 @@ def _run_rollouts(ctx: _Context, rollouts: list, jobs: int, progress: bool) -> l
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         state = {f.name: getattr(ctx, f.name) for f in fields(_Context) if f.name != "memo"}
-        state["dataset"] = (ctx.dataset.preset, ctx.dataset.root)  # opened by each worker
+        d = ctx.dataset
+        state["dataset"] = (d.preset, d.root, d.sequences)  # opened by each worker
         state["predictors"] = [_portable(p) for p in ctx.predictors]
         threads = max(1, torch.get_num_threads() // jobs)
         with ProcessPoolExecutor(

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import torch
 
-from minimal_autoavatar.evaluate import STEPS, Evaluation, Reference, evaluate
+from minimal_autoavatar.evaluate import STEPS, Evaluation, Reference, evaluate, rollout_plan
 from minimal_autoavatar.train import (
     CHECKPOINT_FORMAT,
     CheckpointError,
@@ -59,6 +59,7 @@ __all__ = [
     "load_shipped",
     "load_tutorial_model",
     "check_shipped",
+    "check_sequences",
     "evaluate_shipped",
 ]
 
@@ -105,6 +106,16 @@ def _throughput(log_csv: Path) -> dict:
             "iterations_per_second": 1.0 / secs[len(secs) // 2],
         }
     return out
+
+
+def check_sequences(subject: str, preset: str = "tutorial") -> list[tuple[str, str]]:
+    """The (subject, motion) pairs that the quick check (`CHECK`) of a model of ``subject``
+    reads, known before the data is built (what `Dataset`'s ``sequences`` takes)."""
+    from data_synth.dataset import get_config, splits
+
+    keys = ("splits", "steps", "max_rollouts")
+    plan = rollout_plan(splits(get_config(preset)), subject, *(CHECK[k] for k in keys))
+    return sorted({(subject, motion) for _, motion, *_ in plan})
 
 
 def _check(model, dataset, subject: str) -> dict:

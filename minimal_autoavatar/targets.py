@@ -10,12 +10,14 @@ posed template are searched against the scan mesh by ray casting
 where no crossing was found (holes, silhouettes).
 
 They are cached beside the dataset, ``<root>/<preset>.heights/``: ``<subject>/<motion>.npy``
-(N, V) float32 per sequence and ``manifest.json`` with the dataset's manifest hash, the
-version of the code that computes them (`version`: this module, ``observer.py`` and
-`geometry3d`), the search range and each file's sha256. The cache is rebuilt when the
-dataset, that code or the range changes; a missing, truncated or corrupt file is named and
-only its sequence is recomputed. ``scan_heights(dataset, subject, motion)`` checks, builds
-when needed and loads; a first build of the tutorial preset takes about a minute and a
+(N, V) float32 per sequence and ``manifest.json`` with the version of the code that computes
+them (`version`: this module, ``observer.py`` and `geometry3d`), the search range, and per
+file its sha256 and the hash of the data it was computed from (`data_hash`). The cache is
+rebuilt when that code or the range changes; a sequence whose data was rebuilt, or whose
+file is missing, truncated or corrupt, is named and only it is recomputed, and the
+sequences of a dataset opened for some of them (`Dataset`'s ``sequences``) are the only ones
+computed, the others left for later. ``scan_heights(dataset, subject, motion)`` checks,
+builds when needed and loads; a first build of the tutorial preset takes about a minute and a
 half on 2 cores (about 0.05 s to re-scan a frame and 0.03 s to search its heights).
 """
 
@@ -37,17 +39,18 @@ from tqdm.auto import tqdm
 from data_synth.dataset import (
     Dataset,
     DatasetError,
+    _default_workers,
     _sha256,
     _single_threaded,
     _single_threaded_children,
-    _usable_cores,
     check_files,
+    sequence_files,
 )
 from minimal_autoavatar.observer import H_MAX, H_MIN, signed_heights_from_mesh
 
 __all__ = ["ScanHeights", "scan_heights", "version", "data_hash", "build", "folder"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 def version() -> str:
@@ -97,24 +100,24 @@ def _write(path: Path, heights: np.ndarray) -> None:
 
 
 def _job(root: str, preset: str, subject: str, motion: str) -> None:
-    dataset = Dataset(preset, root, build_if_needed=False, check_hashes=False)
+    dataset = Dataset(preset, root, False, check_hashes=False, sequences=[(subject, motion)])
     _write(folder(dataset) / subject / f"{motion}.npy", sequence_heights(dataset, subject, motion))
 
 
-def data_hash(dataset: Dataset) -> str:
-    """The bytes the heights are computed from: a sha256 of the per-file sha256 that the
-    dataset's manifest lists. Not `Dataset.manifest_hash`, which names the data by its
-    configuration only (what a trained model records: another processor's build of the same
-    configuration differs in its last bits), so that heights are computed again whenever the
-    data is rebuilt with other bytes."""
+def data_hash(dataset: Dataset, subject: str, motion: str) -> str:
+    """The bytes the heights of subject/motion are computed from: a sha256 of the sha256 that
+    the dataset's manifest lists for the sequence's two files. Not `Dataset.manifest_hash`,
+    which names the data by its configuration only (what a trained model records: another
+    processor's build of the same configuration differs in its last bits), so that heights
+    are computed again whenever their sequence is rebuilt with other bytes."""
     manifest = json.loads((dataset.folder / "manifest.json").read_text())
-    files = {rel: f["sha256"] for rel, f in manifest["files"].items()}
+    files = {rel: manifest["files"][rel]["sha256"] for rel in sequence_files(subject, motion)}
     return hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _files(dataset: Dataset) -> list[tuple[str, str, str]]:
-    c = dataset.config
-    return [(s, m, f"{s}/{m}.npy") for s in c.subjects for m in c.motions]
+    """(subject, motion, heights file) of each sequence the dataset was opened for."""
+    return [(s, m, f"{s}/{m}.npy") for s, m in dataset.sequences]
 
 
 def check(dataset: Dataset, check_hashes: bool = True) -> tuple[list[str], dict[str, str]]:
@@ -129,16 +132,21 @@ def check(dataset: Dataset, check_hashes: bool = True) -> tuple[list[str], dict[
     problems = []
     if manifest.get("format_version") != FORMAT_VERSION:
         problems.append(f"format version {manifest.get('format_version')}")
-    if manifest.get("dataset") != data_hash(dataset):
-        problems.append("computed on other data (the dataset was rebuilt)")
     if manifest.get("version") != version():
         problems.append("computed by another version of the observer code (stale)")
     if manifest.get("settings") != _settings():
         problems.append("computed with another search range (stale)")
-    files = manifest.get("files", {})
-    if set(files) != {rel for *_, rel in _files(dataset)}:
-        problems.append("the manifest lists other files than the dataset has")
-    return problems, check_files(folder(dataset), files, check_hashes)
+    if problems:
+        return problems, {}
+    files, broken = manifest.get("files", {}), {}
+    for s, m, rel in _files(dataset):
+        if rel not in files:
+            broken[rel] = f"{rel} is not computed yet"
+        elif files[rel].get("data") != data_hash(dataset, s, m):
+            broken[rel] = f"{rel} was computed on other data (its sequence was rebuilt)"
+    wanted = {rel for *_, rel in _files(dataset)}
+    listed = {rel: f for rel, f in files.items() if rel in wanted}
+    return problems, {**broken, **check_files(folder(dataset), listed, check_hashes)}
 
 
 def build(
@@ -148,13 +156,19 @@ def build(
     quiet: bool = False,
 ) -> Path:
     """Compute and cache the signed heights of every sequence of ``dataset`` (or of the
-    files ``only``, e.g. "B/hips.npy", keeping the others); returns the cache's folder.
-    workers: processes (default: one per usable core for a large preset)."""
+    files ``only``, e.g. "B/hips.npy", keeping the others of the manifest); returns the
+    cache's folder. workers: processes (default: one per usable core for a large preset)."""
     out = folder(dataset)
     manifest_path = out / "manifest.json"
     kept = {}
     if only is not None and manifest_path.exists():
-        kept = json.loads(manifest_path.read_text()).get("files", {})
+        old = json.loads(manifest_path.read_text())
+        if (old.get("format_version"), old.get("version"), old.get("settings")) == (
+            FORMAT_VERSION,
+            version(),
+            _settings(),
+        ):  # heights of the same code and range
+            kept = old.get("files", {})
     manifest_path.unlink(missing_ok=True)  # incomplete until the new manifest is written
     for s in dataset.config.subjects:
         (out / s).mkdir(parents=True, exist_ok=True)
@@ -162,7 +176,7 @@ def build(
     n = dataset.config.n_frames
     total = len(jobs) * n
     if workers is None:
-        workers = 1 if total < 1000 else _usable_cores()
+        workers = _default_workers(total)
     workers = max(1, min(workers, len(jobs)))
     t0 = time.perf_counter()
     with tqdm(total=total, desc="signed heights", unit="frame", disable=quiet) as bar:
@@ -187,20 +201,18 @@ def build(
                 for fut in as_completed(futures):
                     fut.result()
                     bar.update(n)
-    written = {rel for *_, rel in jobs}
-    files = {
-        rel: kept[rel]
-        if rel in kept and rel not in written
-        else {"sha256": _sha256(out / rel), "bytes": (out / rel).stat().st_size}
-        for *_, rel in _files(dataset)
-    }
+    files = dict(kept)  # those of other sequences, kept as they are
+    for s, m, rel in jobs:
+        files[rel] = {
+            "sha256": _sha256(out / rel), "bytes": (out / rel).stat().st_size,
+            "data": data_hash(dataset, s, m),
+        }  # fmt: skip
     manifest = {
         "format_version": FORMAT_VERSION,
         "preset": dataset.preset,
-        "dataset": data_hash(dataset),
         "version": version(),
         "settings": _settings(),
-        "files": files,
+        "files": dict(sorted(files.items())),
     }
     tmp = manifest_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
@@ -235,13 +247,14 @@ class ScanHeights:
                 print(f"Computing the signed heights of '{dataset.preset}' ({problems[0]}).")
                 build(dataset)
             else:
-                print(
-                    "Recomputing "
-                    + ", ".join(broken)
-                    + " only ("
-                    + "; ".join(broken.values())
-                    + ")."
-                )
+                damaged = {r: p for r, p in broken.items() if not p.endswith("not computed yet")}
+                if damaged:
+                    print(f"Recomputing {', '.join(damaged)} only ({'; '.join(damaged.values())}).")
+                if len(broken) > len(damaged):
+                    print(
+                        f"Computing the signed heights of {len(broken) - len(damaged)} "
+                        f"sequence(s) of '{dataset.preset}' not computed yet."
+                    )
                 build(dataset, only=list(broken))
         self._cache: dict[tuple[str, str], torch.Tensor] = {}
 

@@ -129,6 +129,57 @@ def test_a_broken_file_is_named_and_only_its_sequence_rebuilt(
             assert p.stat().st_mtime_ns == mtime  # untouched
 
 
+def test_a_dataset_built_in_parts_builds_only_what_is_asked_then_the_rest(
+    built, tmp_path, capsys, monkeypatch
+):
+    """`Dataset(preset, sequences=...)` builds and checks those sequences only (what the demo
+    reads); a later `Dataset(preset)` builds the others and keeps them: the same bytes as
+    one build of the whole."""
+    root = tmp_path
+    calls, build = [], D.build
+    monkeypatch.setattr(D, "build", lambda *a, **k: calls.append(k.get("only")) or build(*a, **k))
+    part = [("B", "jumping_jacks"), ("A", "one_leg_jump")]
+    ds = D.Dataset("tiny", root, sequences=part)
+    assert calls == [part] and ds.sequences == sorted(part)  # the preset's order: A first
+    assert "opened for A/one_leg_jump, B/jumping_jacks" in repr(ds)
+    assert ds.sequence("B", "jumping_jacks").n_frames == 36
+    with pytest.raises(ValueError, match="not among the sequences this Dataset was opened with"):
+        ds.sequence("A", "jumping_jacks")  # in the preset, not in this object
+    with pytest.raises(ValueError, match="motions"):
+        D.Dataset("tiny", root, sequences=[("A", "moonwalk")])
+    files = json.loads((root / "tiny" / "manifest.json").read_text())["files"]
+    assert sorted(files) == sorted(f for job in part for f in D.sequence_files(*job))
+    problems = D.verify("tiny", root)  # the whole preset: the rest is not built yet
+    assert len(problems) == 2 * (len(D._jobs(D.get_config("tiny"))) - 2), problems
+    assert all(p.endswith(" is not built yet") for p in problems)
+    assert D.verify("tiny", root, sequences=part) == []
+    assert cli(["--root", str(root), "info"]) == 0
+    assert "sequence(s) not built yet (built when needed)" in capsys.readouterr().out
+    kept = {f: (root / "tiny" / f).stat().st_mtime_ns for f in files}
+    calls.clear()
+    D.Dataset("tiny", root)
+    assert "Building the 6 sequence(s) of 'tiny' not built yet" in capsys.readouterr().out
+    assert len(calls) == 1 and len(calls[0]) == len(D._jobs(D.get_config("tiny"))) - 2
+    assert D.verify("tiny", root) == []
+    assert all((root / "tiny" / f).stat().st_mtime_ns == t for f, t in kept.items())
+    whole = json.loads((built / "tiny" / "manifest.json").read_text())["files"]
+    again = json.loads((root / "tiny" / "manifest.json").read_text())["files"]
+    assert again == whole  # every file's bytes as in one build of the whole preset
+
+
+def test_a_stale_manifest_keeps_nothing_when_part_is_rebuilt(built, tmp_path, capsys):
+    """A build of some sequences over a stale dataset (another generator) starts a new
+    manifest: the stale files are not carried over as if they were current."""
+    root = _copy(built, tmp_path)
+    path = root / "tiny" / "manifest.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "generator": "0" * 16}))
+    part = [("A", "jumping_jacks")]
+    D.Dataset("tiny", root, sequences=part)
+    assert "built by another version of data_synth" in capsys.readouterr().out
+    files = json.loads(path.read_text())["files"]
+    assert sorted(files) == sorted(D.sequence_files(*part[0]))
+
+
 def test_splits_follow_the_paper():
     for preset in D.PRESETS:
         cfg = D.get_config(preset)

@@ -169,6 +169,31 @@ def test_the_package_builds_without_a_warning_and_installs(tmp_path):
     assert meta.stdout.strip() == "MIT"
 
 
+def _dry_run(*args: str) -> list[str]:
+    """The commands `make -n -B ARGS` would run, in a scratch .venv path."""
+    if shutil.which("make") is None:
+        pytest.skip("no make on this machine")
+    run = subprocess.run(
+        ["make", "-n", "-B", "VENV=/nonexistent/venv", *args], cwd=ROOT,
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    return run.stdout.splitlines()
+
+
+def test_the_install_is_quiet_unless_asked_and_the_demo_needs_no_test_tools():
+    """`make demo` installs PyTorch and the package, quietly (pip's -qq: no pages of build
+    warnings); the dev extras come with `make test`; VERBOSE=1 shows pip's own output."""
+    quiet = [line for line in _dry_run("setup") if "pip install" in line]
+    assert len(quiet) == 2 and all("--quiet --quiet" in line for line in quiet), quiet
+    assert not any("[dev" in line for line in quiet), "the demo installs no test tools"
+    dev = [line for line in _dry_run("setup-dev") if "pip install" in line]
+    assert any('-e ".[dev]"' in line for line in dev), dev
+    loud = [line for line in _dry_run("setup-dev", "VERBOSE=1") if "pip install" in line]
+    assert len(loud) == 3 and not any("--quiet" in line for line in loud), loud
+    make = (ROOT / "Makefile").read_text()
+    assert re.search(r"\ntest: .*setup-dev", make) and re.search(r"\ndemo: setup\n", make)
+
+
 def test_the_makefile_trains_every_shipped_model():
     """`make table1` and `make baselines` train the models `pretrained.SHIPPED_NAMES` lists."""
     from minimal_autoavatar.pretrained import SHIPPED_NAMES

@@ -213,18 +213,35 @@ def test_demo_twice_writes_the_same_rollout(root, tmp_path, capsys):
 
 
 def test_evaluate_twice_writes_the_same_tables(tmp_path, capsys):
+    """`python -m minimal_autoavatar evaluate` on the shipped models (one rollout per split,
+    coarse meshes): every predictor in Table 1 (a) and (b), their CSV files and the plot; a
+    second run reads every rollout from the cache and writes the same bytes."""
     argv = ["evaluate", "--out", str(tmp_path), "--max-rollouts", "1", "--resolution", "32"]
     argv += ["--steps", "1", "2"]
     assert cli(argv) == 0
+    out = capsys.readouterr().out
+    names = ("Template", "Hold", "Pose", "Pose+dPose", "PoseTCN", "G-embed", "L-embed",
+             "Ours (paper inputs)", "Ours")  # fmt: skip
+    for name in names:
+        assert f"| {name} |" in out, name
     first = _files(tmp_path)
     tables = [n for n in sorted(first) if not n.startswith("cache/")]
     assert tables == ["dynamics.csv", "evaluation.md", "rollout_errors.png", "steps.csv",
                       "table1a.csv", "table1b.csv"]  # fmt: skip
+    md = (tmp_path / "evaluation.md").read_text()
+    assert "**(a) mean scan-to-prediction distance" in md and "**(b) mean squared error" in md
+    # a row per table and split, and one per split in the dynamics table
+    assert md.count("| Ours |") == 2 * 2 + 2 and md.count("| Ours | interpolation |") == 1
+    assert len((tmp_path / "steps.csv").read_text().splitlines()) == 1 + 9 * 2 * 2  # k = 1, 2
+    for name in ("table1a.csv", "table1b.csv"):  # a row per predictor and split
+        assert len((tmp_path / name).read_text().splitlines()) == 1 + 9 * 2
     assert any(n.startswith("cache/") for n in first)  # the rollouts, read by the second run
     assert cli(argv) == 0
-    again = _files(tmp_path)
+    again = capsys.readouterr().out
+    assert "rollouts already evaluated are read from" in again
+    assert "rollout 0 / 0" in again and "volume (reference) 0 / 0" in again  # nothing recomputed
     _no_temporary_files(tmp_path)
-    assert _bytes(again) == _bytes(first)
+    assert _bytes(_files(tmp_path)) == _bytes(first)
 
 
 def test_course_commands_twice(tmp_path, capsys):

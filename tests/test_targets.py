@@ -60,10 +60,14 @@ def test_manifest_records_data_code_and_settings(root):
     ds = D.Dataset("tiny", root)
     manifest = json.loads((TG.folder(ds) / "manifest.json").read_text())
     assert TG.folder(ds) == root / "tiny.heights"
-    assert manifest["dataset"] == TG.data_hash(ds) and manifest["version"] == TG.version()
+    assert manifest["version"] == TG.version()
     assert manifest["settings"] == {"h_min": H_MIN, "h_max": H_MAX}
     c = ds.config
     assert set(manifest["files"]) == {f"{s}/{m}.npy" for s in c.subjects for m in c.motions}
+    for s in c.subjects:
+        for m in c.motions:
+            assert manifest["files"][f"{s}/{m}.npy"]["data"] == TG.data_hash(ds, s, m)
+    assert len({f["data"] for f in manifest["files"].values()}) == len(manifest["files"])
     assert TG.check(ds) == ([], {})
 
 
@@ -72,16 +76,19 @@ def test_heights_name_the_bytes_of_the_data(root, tmp_path):
     build differs in its last bits; its heights are its own), a trained model to the
     dataset's configuration (`Dataset.manifest_hash`)."""
     ds = _copy(root, tmp_path)
-    h, config_hash = TG.data_hash(ds), ds.manifest_hash
+    h, config_hash = TG.data_hash(ds, "A", "jumping_jacks"), ds.manifest_hash
+    other = TG.data_hash(ds, "B", "jumping_jacks")
     path = ds.folder / "manifest.json"
     manifest = json.loads(path.read_text())
-    first = sorted(manifest["files"])[0]
-    manifest["files"][first]["sha256"] = "f" * 64  # the same data built elsewhere
+    rel = D.sequence_files("A", "jumping_jacks")[1]
+    manifest["files"][rel]["sha256"] = "f" * 64  # the same data built elsewhere
     path.write_text(json.dumps(manifest))
-    assert TG.data_hash(ds) != h
+    assert TG.data_hash(ds, "A", "jumping_jacks") != h
+    assert TG.data_hash(ds, "B", "jumping_jacks") == other  # each sequence its own
     assert D.manifest_hash("tiny", ds.root) == config_hash
     problems, broken = TG.check(ds)
-    assert any("computed on other data" in p for p in problems) and not broken
+    assert not problems and list(broken) == ["A/jumping_jacks.npy"]
+    assert "computed on other data" in broken["A/jumping_jacks.npy"]
 
 
 def test_a_verified_cache_is_not_rebuilt(root, monkeypatch):
@@ -114,11 +121,39 @@ def test_a_broken_file_is_named_and_only_it_recomputed(root, tmp_path, capsys, d
     assert np.array_equal(heights("B", "one_leg_jump").numpy(), np.load(broken))
 
 
+def test_a_dataset_opened_for_some_sequences_computes_only_theirs(root, tmp_path, capsys):
+    """The heights of a `Dataset` opened for some sequences (the demo's) are computed for
+    those alone; opened later for every sequence, the others are computed and these kept."""
+    for name in ("tiny",):
+        shutil.copytree(root / name, tmp_path / name)
+    part = [("B", "one_leg_jump")]
+    ds = D.Dataset("tiny", tmp_path, sequences=part)
+    h = TG.scan_heights(ds, "B", "one_leg_jump")
+    assert "Computing the signed heights of 'tiny'" in capsys.readouterr().out
+    files = json.loads((TG.folder(ds) / "manifest.json").read_text())["files"]
+    assert list(files) == ["B/one_leg_jump.npy"]
+    kept = (TG.folder(ds) / "B" / "one_leg_jump.npy").stat().st_mtime_ns
+    whole = D.Dataset("tiny", tmp_path)
+    problems, broken = TG.check(whole)
+    assert not problems and len(broken) == len(whole.sequences) - 1
+    assert all(p.endswith("is not computed yet") for p in broken.values())
+    TG.ScanHeights(whole)
+    out = capsys.readouterr().out
+    n = len(whole.sequences) - 1
+    assert f"Computing the signed heights of {n} sequence(s) of 'tiny' not computed yet" in out
+    assert "Recomputing" not in out and TG.check(whole) == ([], {})
+    assert (TG.folder(ds) / "B" / "one_leg_jump.npy").stat().st_mtime_ns == kept
+    assert torch.equal(TG.ScanHeights(whole)("B", "one_leg_jump"), h)
+    assert (TG.folder(ds) / "manifest.json").read_text() == (
+        TG.folder(D.Dataset("tiny", root)) / "manifest.json"
+    ).read_text()  # as if computed in one go
+
+
 @pytest.mark.parametrize(
     ("field", "value", "match"),
     [
         ("version", "0" * 16, "another version of the observer code"),
-        ("dataset", "0" * 16, "computed on other data"),
+        ("format_version", 1, "format version 1"),
         ("settings", {"h_min": -0.03, "h_max": 0.08}, "another search range"),
     ],
 )
