@@ -49,6 +49,11 @@ def first_run(folder: Path) -> tuple[dict[str, float], float, float, list[str]]:
     if proc.wait() != 0:
         raise SystemExit("make demo failed:\n" + "\n".join(lines[-30:]))
     wall, cpu = time.perf_counter() - t0, cpu_seconds() - cpu0
+    torch = subprocess.run(
+        [str(folder / ".venv" / "bin" / "python"), "-c", "import torch; print(torch.__version__)"],
+        capture_output=True, text=True, check=True,
+    ).stdout.strip()  # fmt: skip
+    lines.append(f"(the clone's PyTorch: {torch})")
     done = next(m for line in lines if (m := DONE.match(line.split("\r")[-1])))
     steps = {"install": install}
     for part in done["steps"].split(", "):
@@ -79,7 +84,8 @@ def main(argv=None) -> int:
         *[f"| {what} | {s:.0f} |" for what, s in rows],
         f"| **the whole `make demo`** | **{wall:.0f}** (CPU {cpu:.0f}) |",
         "",
-        f"The install printed {install_lines} line(s) (pip's output is shown with VERBOSE=1).",
+        f"The install printed {install_lines} line(s) (pip's output is shown with VERBOSE=1) and "
+        f"installed PyTorch {lines[-1].split(': ')[1][:-1]}.",
     ]
     write("first_run", "\n".join(table), "python benchmarks/first_run.py", wall, cpu)
     return 0
