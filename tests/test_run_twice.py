@@ -12,9 +12,11 @@ import json
 import shutil
 from pathlib import Path
 
+import imageio.v2 as imageio
 import nbformat
 import pytest
 import torch
+import trimesh
 
 from data_synth.__main__ import main as data_cli
 from minimal_autoavatar import pretrained
@@ -145,7 +147,8 @@ def test_export_model_twice_declines_and_force_replaces_whole_files(
     root, run_dir, tmp_path, capsys, monkeypatch
 ):
     # the shipped models' evaluation needs the tutorial clips; on the tiny ones, a small one
-    monkeypatch.setattr(pretrained, "REPORT", dict(steps=(1, 2), resolution=32, every=5))
+    report = dict(steps=(1, 2), resolution=32, every=5, max_rollouts=1)
+    monkeypatch.setattr(pretrained, "REPORT", report)
     check = dict(splits=("extrapolation",), steps=(1,), resolution=32, max_rollouts=1, every=5)
     monkeypatch.setattr(pretrained, "CHECK", check)
     target = tmp_path / "models" / "tiny.pt"
@@ -197,10 +200,33 @@ def test_rollout_twice_writes_the_same_meshes(root, run_dir, tmp_path, capsys):
     assert sorted(_files(tmp_path)) == [*frames[:2], "rollout.gif", "rollout_error.png"]
 
 
-def test_demo_twice_writes_the_same_rollout(root, tmp_path, capsys):
+def _check_demo(out: str, folder: Path) -> None:
+    """What one run of the demo printed and wrote (in fast mode)."""
+    for step in ("[1/4] dataset", "[2/4]", "[3/4] rollout", "[4/4] metrics", "true surface"):
+        assert step in out, step
+    plys = sorted(folder.glob("frame_*.ply"))
+    assert len(plys) == 8 and len(trimesh.load(plys[0]).faces) > 100
+    frames = imageio.mimread(folder / "rollout.gif")
+    assert len(frames) == 8 and frames[0].shape[0] > frames[0].shape[1] / 2  # two tall panels
+    assert (folder / "rollout_error.png").stat().st_size > 5000
+    line = next(x for x in out.splitlines() if "mean distance to the true surface over" in x)
+    assert "Hold" in line and "Template" in line and line.count(" mm") == 3, line
+    done = out.strip().splitlines()[-3]  # the time of each step
+    assert done.startswith("done in") and all(f"{x} " in done for x in ("dataset", "rollout")), done
+    last = out.strip().splitlines()[-2:]  # where the files are, and what to open next
+    assert "rollout.gif" in last[0] and "rollout_error.png" in last[0], last
+    assert "00_the_jiggling_body_dataset.ipynb" in last[1] and "make lab" in last[1], last
+
+
+def test_demo_twice_writes_the_same_rollout(root, tmp_path, capsys, monkeypatch):
+    """The README's main command, in fast mode (the tiny dataset and a model trained on the
+    spot; `make demo` uses the shipped model): every stage runs and writes its files, and a
+    second run prints and writes the same."""
+    monkeypatch.setenv("AUTOAVATAR_FAST", "1")
     argv = ["demo", "--out", str(tmp_path), "--data-root", str(root)]
     assert cli(argv) == 0
     first, meshes = capsys.readouterr().out, _files(tmp_path / "rollout")
+    _check_demo(first, tmp_path / "rollout")
     assert cli(argv) == 0
     second = capsys.readouterr().out
     assert "[4/4] metrics" in second and len(meshes) == 8 + 2  # the meshes, the GIF, the plot
