@@ -28,7 +28,7 @@ def _info(root: Path) -> int:
         if not (folder / "manifest.json").exists():
             print(f"  {preset:9s} not built  (python -m data_synth build --preset {preset})")
             continue
-        waiting = [p for p in problems if p.endswith(" is not built yet")]
+        waiting = [p for p in problems if p.endswith(dataset.NOT_BUILT)]
         status = "ok" if not problems else "NEEDS REBUILD: " + "; ".join(problems)
         if problems and len(waiting) == len(problems):  # a build in parts
             status = f"ok, {len(waiting) // 2} sequence(s) not built yet (built when needed)"

@@ -395,6 +395,14 @@ def _jobs(config: DatasetConfig) -> list[tuple[str, str]]:
     return [(s, m) for s in config.subjects for m in config.motions]
 
 
+NOT_BUILT = "is not built yet"  # the problem of a file a build in parts has not made yet
+
+
+def _names(pairs) -> str:
+    """ "A/hips, B/knees": (subject, motion) pairs as the messages name them."""
+    return ", ".join(f"{s}/{m}" for s, m in pairs)
+
+
 def _sequences(config: DatasetConfig, sequences=None) -> list[tuple[str, str]]:
     """The (subject, motion) pairs of ``sequences`` (default: every one of the preset), in
     the preset's order, each checked to be one of the preset's."""
@@ -442,7 +450,7 @@ def build(
                 kept = old.get("files", {})
     manifest_path.unlink(missing_ok=True)  # incomplete until the new manifest is written
     t0 = time.perf_counter()
-    jobs = _sequences(config, None if only is None else [tuple(j) for j in only])
+    jobs = _sequences(config, only)
     for subject in config.subjects:
         (folder / subject).mkdir(exist_ok=True)
     total = len(jobs) * config.n_frames
@@ -548,7 +556,7 @@ def _check(
     files = manifest.get("files", {})
     if not set(files) <= expected:
         problems.append("the manifest lists files that the preset does not have")
-    broken = {rel: f"{rel} is not built yet" for rel in sorted(wanted - set(files))}
+    broken = {rel: f"{rel} {NOT_BUILT}" for rel in sorted(wanted - set(files))}
     listed = {rel: meta for rel, meta in files.items() if rel in wanted}
     return problems, {**broken, **check_files(folder, listed, check_hashes)}
 
@@ -586,15 +594,15 @@ def repair(
     missing, truncated or corrupt file when the rest of it is sound; a fresh build of those
     asked for otherwise. Returns the problems it found (empty: nothing done)."""
     problems, broken = _check(preset, root, True, sequences)
-    config = get_config(preset)
     if problems:
         if not quiet:
             print(f"The '{preset}' dataset needs building ({problems[0]}); building it now.")
-        build(preset, root, quiet=quiet, only=None if sequences is None else sequences)
+        build(preset, root, quiet=quiet, only=sequences)
     elif broken:
-        only = [j for j in _jobs(config) if any(f in broken for f in sequence_files(*j))]
-        names = ", ".join(f"{s}/{m}" for s, m in only)
-        damaged = [p for p in broken.values() if not p.endswith(" is not built yet")]
+        jobs = _jobs(get_config(preset))
+        only = [j for j in jobs if any(f in broken for f in sequence_files(*j))]
+        names = _names(only)
+        damaged = [p for p in broken.values() if not p.endswith(NOT_BUILT)]
         if not quiet and damaged:
             print(
                 f"The '{preset}' dataset has {len(damaged)} broken file(s) ("
@@ -709,7 +717,7 @@ class Dataset:
             f"Dataset({self.preset!r}: {len(c.subjects)} subjects x {len(c.motions)} motions "
             f"x {c.n_frames} frames at {c.fps:g} fps, at {self.folder}"
             + ("" if self.sequences == _jobs(c) else
-               f"; opened for {', '.join(f'{s}/{m}' for s, m in self.sequences)}")
+               f"; opened for {_names(self.sequences)}")
             + ")"
         )  # fmt: skip
 
@@ -734,7 +742,7 @@ class Dataset:
         if (subject, motion) not in self.sequences:
             raise ValueError(
                 f"{subject}/{motion} is not among the sequences this Dataset was opened with "
-                f"({', '.join(f'{s}/{m}' for s, m in self.sequences)}): open "
+                f"({_names(self.sequences)}): open "
                 f"Dataset({self.preset!r}) for every sequence, or pass it in sequences."
             )
 

@@ -158,18 +158,14 @@ def demo(out: Path, data_root: Path | None = None) -> int:
     from .train import get_config, load_model, train
 
     t0 = time.perf_counter()
-    preset, name = ("tiny", "tiny") if fast_mode() else ("tutorial", "tutorial")
-    subject = get_config(name).subject
+    preset = "tiny" if fast_mode() else "tutorial"  # the dataset, and the config trained on it
+    subject = get_config(preset).subject
     motion = dict(get_data_config(preset).extrapolation_motion)[subject]
-    seconds = {}  # wall seconds of each step, printed at the end
+    starts = {}  # when each step began, for the times printed at the end
 
     def step(name: str, line: str) -> None:
-        now = time.perf_counter()
-        if seconds:
-            last = list(seconds)[-1]
-            seconds[last] = now - seconds[last]
-        seconds[name] = now
-        print(f"[{len(seconds)}/4] {line}")
+        starts[name] = time.perf_counter()
+        print(f"[{len(starts)}/4] {line}")
 
     step("dataset", f"dataset '{preset}'")
     # The shipped model needs only the sequences the demo shows and checks (a model trained
@@ -190,7 +186,7 @@ def demo(out: Path, data_root: Path | None = None) -> int:
 
     if fast_mode():
         step("model", "fast mode: training the 'tiny' config on the spot (seconds)")
-        ckpt = train(get_config(name), out / "run_tiny", dataset_root=data_root, restart=True)
+        ckpt = train(get_config(preset), out / "run_tiny", dataset_root=data_root, restart=True)
         model, meta = load_model(ckpt, ds)
     else:
         step("model", "the shipped tutorial model")
@@ -237,10 +233,10 @@ def demo(out: Path, data_root: Path | None = None) -> int:
             f"{measured['scan_mm']:.3f} mm; the full comparison: python -m minimal_autoavatar "
             "evaluate"
         )
-    seconds["metrics"] = time.perf_counter() - seconds["metrics"]
+    ends = [*list(starts.values())[1:], time.perf_counter()]
     print(
-        f"done in {time.perf_counter() - t0:.0f} s ("
-        + ", ".join(f"{name} {s:.0f} s" for name, s in seconds.items())
+        f"done in {ends[-1] - t0:.0f} s ("
+        + ", ".join(f"{n} {e - s:.0f} s" for (n, s), e in zip(starts.items(), ends, strict=True))
         + ")."
     )
     print(

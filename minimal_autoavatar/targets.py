@@ -104,15 +104,31 @@ def _job(root: str, preset: str, subject: str, motion: str) -> None:
     _write(folder(dataset) / subject / f"{motion}.npy", sequence_heights(dataset, subject, motion))
 
 
+NOT_COMPUTED = "is not computed yet"  # a sequence of a dataset built in parts, not yet here
+
+
+def _data_hashes(dataset: Dataset) -> dict[tuple[str, str], str]:
+    """`data_hash` of every sequence the dataset was opened for, its manifest read once."""
+    manifest = json.loads((dataset.folder / "manifest.json").read_text())
+    return {
+        (s, m): hashlib.sha256(
+            json.dumps(
+                {rel: manifest["files"][rel]["sha256"] for rel in sequence_files(s, m)},
+                sort_keys=True,
+            ).encode()
+        ).hexdigest()[:16]
+        for s, m in dataset.sequences
+    }
+
+
 def data_hash(dataset: Dataset, subject: str, motion: str) -> str:
     """The bytes the heights of subject/motion are computed from: a sha256 of the sha256 that
     the dataset's manifest lists for the sequence's two files. Not `Dataset.manifest_hash`,
     which names the data by its configuration only (what a trained model records: another
     processor's build of the same configuration differs in its last bits), so that heights
     are computed again whenever their sequence is rebuilt with other bytes."""
-    manifest = json.loads((dataset.folder / "manifest.json").read_text())
-    files = {rel: manifest["files"][rel]["sha256"] for rel in sequence_files(subject, motion)}
-    return hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()[:16]
+    dataset.check_names(subject, motion)
+    return _data_hashes(dataset)[subject, motion]
 
 
 def _files(dataset: Dataset) -> list[tuple[str, str, str]]:
@@ -138,14 +154,13 @@ def check(dataset: Dataset, check_hashes: bool = True) -> tuple[list[str], dict[
         problems.append("computed with another search range (stale)")
     if problems:
         return problems, {}
-    files, broken = manifest.get("files", {}), {}
+    files, broken, data = manifest.get("files", {}), {}, _data_hashes(dataset)
     for s, m, rel in _files(dataset):
         if rel not in files:
-            broken[rel] = f"{rel} is not computed yet"
-        elif files[rel].get("data") != data_hash(dataset, s, m):
+            broken[rel] = f"{rel} {NOT_COMPUTED}"
+        elif files[rel].get("data") != data[s, m]:
             broken[rel] = f"{rel} was computed on other data (its sequence was rebuilt)"
-    wanted = {rel for *_, rel in _files(dataset)}
-    listed = {rel: f for rel, f in files.items() if rel in wanted}
+    listed = {rel: files[rel] for *_, rel in _files(dataset) if rel in files}
     return problems, {**broken, **check_files(folder(dataset), listed, check_hashes)}
 
 
@@ -201,11 +216,11 @@ def build(
                 for fut in as_completed(futures):
                     fut.result()
                     bar.update(n)
-    files = dict(kept)  # those of other sequences, kept as they are
+    files, data = dict(kept), _data_hashes(dataset)  # those of other sequences, kept
     for s, m, rel in jobs:
         files[rel] = {
             "sha256": _sha256(out / rel), "bytes": (out / rel).stat().st_size,
-            "data": data_hash(dataset, s, m),
+            "data": data[s, m],
         }  # fmt: skip
     manifest = {
         "format_version": FORMAT_VERSION,
@@ -247,7 +262,7 @@ class ScanHeights:
                 print(f"Computing the signed heights of '{dataset.preset}' ({problems[0]}).")
                 build(dataset)
             else:
-                damaged = {r: p for r, p in broken.items() if not p.endswith("not computed yet")}
+                damaged = {r: p for r, p in broken.items() if not p.endswith(NOT_COMPUTED)}
                 if damaged:
                     print(f"Recomputing {', '.join(damaged)} only ({'; '.join(damaged.values())}).")
                 if len(broken) > len(damaged):
