@@ -149,10 +149,9 @@ def build_learner(out: Path, notebooks: list[Path]) -> list[Path]:
 
 
 def check_learner(paths: list[Path], timeout: int = 900, cwd: Path | None = None) -> list[str]:
-    """Execute learner notebooks; return a list of problems (empty when all is well).
+    """Execute learner notebooks; return a list of problems (empty when all is well), as
+    `learner_problems` judges them.
 
-    Allowed: a ``NotImplementedError`` raised in an exercise's check cell. Required:
-    every check cell raises one, which shows the stub really replaced the solution.
     cwd: the kernel's working folder (default: each notebook's own folder).
     """
     from nbclient import NotebookClient
@@ -160,8 +159,6 @@ def check_learner(paths: list[Path], timeout: int = 900, cwd: Path | None = None
     problems = []
     for path in paths:
         nb = nbformat.read(path, as_version=4)
-        exercises = find_exercises(nb, str(path))
-        checks = {e.check_cell: e for e in exercises}
         client = NotebookClient(
             nb,
             timeout=timeout,
@@ -170,22 +167,32 @@ def check_learner(paths: list[Path], timeout: int = 900, cwd: Path | None = None
             resources={"metadata": {"path": str(cwd or path.parent)}},
         )
         client.execute()
-        for i, cell in enumerate(nb.cells):
-            if cell.cell_type != "code":
+        problems += learner_problems(nb, path.name)
+    return problems
+
+
+def learner_problems(nb: nbformat.NotebookNode, name: str = "notebook") -> list[str]:
+    """The problems of an executed learner notebook (its cells' outputs), empty when all is
+    well. Allowed: a ``NotImplementedError`` raised in an exercise's check cell. Required:
+    every check cell raises one, which shows the stub really replaced the solution."""
+    checks = {e.check_cell: e for e in find_exercises(nb, name)}
+    problems = []
+    for i, cell in enumerate(nb.cells):
+        if cell.cell_type != "code":
+            continue
+        errors = [o for o in cell.outputs if o.output_type == "error"]
+        for err in errors:
+            if err.ename == "NotImplementedError" and i in checks:
                 continue
-            errors = [o for o in cell.outputs if o.output_type == "error"]
-            for err in errors:
-                if err.ename == "NotImplementedError" and i in checks:
-                    continue
-                problems.append(
-                    f"{path.name}, cell {i}: {err.ename}: {err.evalue} (only the stubs' "
-                    "NotImplementedError in check cells is allowed)"
-                )
-            if i in checks and not any(e.ename == "NotImplementedError" for e in errors):
-                problems.append(
-                    f"{path.name}, cell {i}: the check of Exercise {checks[i].id} did not "
-                    "raise NotImplementedError, so the stub did not replace the solution"
-                )
+            problems.append(
+                f"{name}, cell {i}: {err.ename}: {err.evalue} (only the stubs' "
+                "NotImplementedError in check cells is allowed)"
+            )
+        if i in checks and not any(e.ename == "NotImplementedError" for e in errors):
+            problems.append(
+                f"{name}, cell {i}: the check of Exercise {checks[i].id} did not "
+                "raise NotImplementedError, so the stub did not replace the solution"
+            )
     return problems
 
 
