@@ -20,6 +20,13 @@ The paper's method, in the order of one autoregressive step (read in this order)
     metrics.py     Sec. 4.1   scan-to-prediction distance and its rollout protocol
     evaluate.py    Table 1    every predictor beside Template and Hold on the same rollouts
 
+The other rows of Table 1, each a configuration of the shared parts or a model of its own:
+
+    posetcn.py     Sec. 4.1   PoseTCN: a temporal convolution over 16 localized poses
+    embeddings.py  Sec. 4.1   G-embed and L-embed: autoregression of learned latent codes
+    snarf.py       Sec. 4.1   SNARF: a canonical surface posed by a forward skinning field,
+                              canonical correspondences by Broyden's method
+
 Around it: ``pretrained.py`` (the shipped models: export, load, check), ``cli.py`` (the
 command line, ``python -m minimal_autoavatar``), ``viz.py`` (figures that render headless),
 ``settings.py`` (the run-time settings: fast mode) and ``course/`` (exercises, learner

@@ -117,13 +117,17 @@ class Reference:
 
 def predictor_name(predictor) -> str:
     """The name a predictor has in the tables: Template, Hold, Pose, Pose+dPose, PoseTCN,
-    Ours, or "Ours (paper inputs)" for the full model with the paper's inputs (T = 3 frames
-    of heights and poses, no skin acceleration; the tutorial's Ours has more)."""
+    G-embed, L-embed, SNARF, Ours, or "Ours (paper inputs)" for the full model with the
+    paper's inputs (T = 3 frames of heights and poses, no skin acceleration; the tutorial's
+    Ours has more)."""
     if isinstance(predictor, Reference):
         return predictor.kind.capitalize()
-    name, e = predictor.config.variant, predictor.config.encoder
+    name = predictor.config.variant
+    if name != "Ours":
+        return name
+    e = predictor.config.encoder
     paper = e.history == 3 and e.pose_history in (None, 3) and not e.with_skin_acceleration
-    return f"{name} (paper inputs)" if name == "Ours" and paper else name
+    return f"{name} (paper inputs)" if paper else name
 
 
 def true_heights(dataset, subject: str, motion: str, frames) -> torch.Tensor:

@@ -31,6 +31,10 @@ learning rates of the paper for the ``paper`` config. Configurations (`CONFIGS`)
   configuration of the same encoder and decoder (`ARCHITECTURES`: `posetcn`, `embeddings`),
   on the same data at about the same budget (their shipped files sit beside the tutorial
   model; ``make table1`` trains whichever is missing).
+* ``tutorial_snarf``: Table 1's SNARF row (`snarf`: a canonical surface posed by a learned
+  forward skinning field through root finding), on the same data and scans with Eq. (3)
+  and the tutorial's heights loss, as many iterations as the full model's training time
+  buys it. Not shipped yet: ``python -m minimal_autoavatar train --config tutorial_snarf``.
 * ``paper``: the paper's sizes, point counts, iterations and learning rates, on the
   ``full`` dataset; for a GPU.
 
@@ -91,6 +95,7 @@ from minimal_autoavatar.losses import (
 )
 from minimal_autoavatar.model import AutoAvatar, ModelConfig, model_config
 from minimal_autoavatar.posetcn import PoseTCNAvatar, PoseTCNConfig, posetcn_config
+from minimal_autoavatar.snarf import SnarfAvatar, SnarfConfig
 from minimal_autoavatar.targets import scan_heights
 
 __all__ = [
@@ -240,6 +245,7 @@ HEIGHTS_HISTORY = 12
 # G-embed's and L-embed's stages: the codes with the shape decoder (the prior heights, then
 # both heights losses), then the dynamics alone, which are cheap
 EMBED_ITERATIONS = (3000, 1000, 6000)
+SNARF_ITERATIONS = (750, 200)
 
 
 def _tutorial(name: str, variant: str) -> TrainConfig:
@@ -321,6 +327,19 @@ CONFIGS: dict[str, TrainConfig] = {
     "tutorial_posetcn": _tutorial("tutorial_posetcn", "PoseTCN"),
     "tutorial_paper_inputs": _tutorial("tutorial_paper_inputs", "Ours (paper inputs)"),
     "tutorial_gembed": _tutorial("tutorial_gembed", "G-embed"),
+    # SNARF (`snarf`): Eq. (3) on the raw scans with the tutorial's heights loss, as many
+    # iterations as the full model's training time buys it (benchmarks/training_speed.py)
+    "tutorial_snarf": TrainConfig(
+        name="tutorial_snarf",
+        dataset="tutorial",
+        subject="B",
+        model=SnarfConfig(),
+        stages=(
+            StageConfig(SNARF_ITERATIONS[0], 3e-4, TUTORIAL_STAGE1, losses=("igr", "sdf")),
+            StageConfig(SNARF_ITERATIONS[1], 1e-4, TUTORIAL_STAGE1, losses=("igr", "sdf")),
+        ),
+        checkpoint_every=100,
+    ),  # fmt: skip
     "tutorial_lembed": _tutorial("tutorial_lembed", "L-embed"),
     "paper": TrainConfig(
         name="paper",
@@ -361,6 +380,7 @@ FORWARD_MODULES = (
 # its code version only, so adding a baseline leaves the other checkpoints valid.
 ARCHITECTURES = (
     (PoseTCNConfig, PoseTCNAvatar, ("minimal_autoavatar.posetcn",)),
+    (SnarfConfig, SnarfAvatar, ("minimal_autoavatar.snarf",)),
     # the test-time fit of the history's codes (with the heights losses) is part of a rollout
     (
         EmbeddingConfig,
@@ -794,7 +814,14 @@ def _begin_stage(model: AutoAvatar, optimizer, stage: StageConfig) -> None:
     for group in optimizer.param_groups:
         group["lr"] = stage.lr * group.get("lr_scale", 1.0)
     for part in PARTS:
-        getattr(model, part).requires_grad_(part not in stage.frozen)
+        module = getattr(model, part, None)
+        if module is not None:
+            module.requires_grad_(part not in stage.frozen)
+        elif part in stage.frozen:
+            raise ValueError(
+                f"the stage freezes the {part}, which a {type(model).__name__} has not: "
+                "leave StageConfig.frozen empty for it."
+            )
 
 
 def _finite_values(terms: dict, stage: int, iteration: int) -> dict[str, float]:
