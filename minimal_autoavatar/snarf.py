@@ -275,12 +275,16 @@ def attach(
     guess of its ``bone`` (...,) long, R^T (x_d - t), whose Jacobian is a rotation, so that a
     query no root explains (far from the body, or where the field folds) keeps the canonical
     surface's gradient instead of one blown up by a nearly singular J."""
-    J_inv = torch.linalg.inv(skinning_jacobian(field, x_c, rot, trans))
-    x_c = x_c.detach()
-    corrected = x_c - (J_inv @ (skin(field, x_c, rot, trans) - x_d)[..., None])[..., 0]
     r, t = rot[bone].to(x_d), trans[bone].to(x_d)
-    rigid = (r.transpose(-1, -2) @ (x_d - t)[..., None])[..., 0]
-    return torch.where(valid[..., None], corrected, rigid)
+    out = (r.transpose(-1, -2) @ (x_d - t)[..., None])[..., 0]  # the rigid guesses
+    # the correction on the valid roots alone: an invalid root's J may be singular, and its
+    # inverse would put NaN into the gradients even where it is not used
+    root = x_c.detach()[valid]
+    J_inv = torch.linalg.inv(skinning_jacobian(field, root, rot, trans))
+    step = (J_inv @ (skin(field, root, rot, trans) - x_d[valid])[..., None])[..., 0]
+    out = out.clone()
+    out[valid] = root - step
+    return out
 
 
 # ------------------------------------------------------------------------------ the model
