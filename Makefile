@@ -10,8 +10,8 @@
 #               (NOTEBOOKS="00 03" for some; needs a Chromium, see README); fast mode
 # and one for maintainers:
 #   make model      train the tutorial config and write the shipped model
-#   make baselines  the same for the baselines of Table 1 (Pose, Pose+dPose, PoseTCN, G-embed,
-#                   L-embed and the full model with the paper's inputs)
+#   make baselines  the same for the baselines of Table 1 (SNARF, SoftSMPL, Pose, Pose+dPose,
+#                   PoseTCN, G-embed, L-embed and the full model with the paper's inputs)
 #   make table1     the experiment: trains and exports every shipped model that is missing
 #                   (JOBS=2 at a time, one thread each), then `make evaluate`, whose cache
 #                   makes a re-run after adding a model cost that model's rollouts only
@@ -31,8 +31,8 @@ RESTART ?=
 JOBS ?= 2
 # every shipped model (pretrained.SHIPPED_NAMES), the longest to train first, so that JOBS=2
 # trainings at a time finish together
-SHIPPED := tutorial_lembed tutorial tutorial_gembed tutorial_pose tutorial_pose_dpose \
-	tutorial_posetcn tutorial_paper_inputs
+SHIPPED := tutorial_lembed tutorial_gembed tutorial_posetcn tutorial_snarf tutorial_paper_inputs \
+	tutorial tutorial_pose_dpose tutorial_pose tutorial_softsmpl
 MODELS := minimal_autoavatar/models
 NOTEBOOKS ?=
 BIN := $(VENV)/bin

@@ -33,8 +33,10 @@ from pathlib import Path
 
 import results
 
-from minimal_autoavatar.evaluate import STAGES
-from minimal_autoavatar.pretrained import SPOT, evaluate_shipped
+from data_synth.dataset import get_config, splits
+from minimal_autoavatar import viz
+from minimal_autoavatar.evaluate import STAGES, Evaluation, rollout_plan
+from minimal_autoavatar.pretrained import FIG7, SPOT, evaluate_shipped
 
 CACHE = results.ROOT / "outputs" / "table1" / "cache"
 
@@ -88,6 +90,62 @@ def summary_table(result, split: str = "extrapolation", steps=SUMMARY_STEPS) -> 
     return "\n".join(lines) + "\n"
 
 
+FIG7_METRICS = {"scan_mm": "scan to prediction (mm)", "volume_scan": "volume change error"}
+
+
+def fig7_start() -> int:
+    """The first frame `FIG7`'s one rollout predicts (`evaluate.rollout_plan`)."""
+    clips = splits(get_config("tutorial"))
+    plan = rollout_plan(
+        clips, "B", FIG7["splits"], FIG7["steps"], max_rollouts=FIG7["max_rollouts"]
+    )
+    ((_, _, start, _, _),) = plan
+    return start
+
+
+def per_frame(result: Evaluation, metric: str) -> tuple[list[int], dict[str, list[float]]]:
+    """The frames of `FIG7`'s one rollout and each predictor's ``metric`` at each of them."""
+    ks, values = result.by_step(metric, FIG7["splits"][0])
+    return [fig7_start() + k - 1 for k in ks], values
+
+
+def fig7_table(result: Evaluation) -> str:
+    """Markdown: per predictor of `FIG7`, each metric's mean over the frames, and the share
+    of the frames at which the full model's value is the lower (the paper's Fig. 7 claim:
+    lower than SoftSMPL's "for the majority of frames")."""
+    means = {m: per_frame(result, m) for m in FIG7_METRICS}
+    n_frames = len(means["scan_mm"][0])
+    lines = [
+        f"One rollout of the extrapolation motion from frame {fig7_start()}, {n_frames} frames "
+        "(`pretrained.FIG7`), each frame against its scan.",
+        "",
+        "| predictor | mean scan to prediction, mm | frames where Ours is closer | "
+        "mean volume change error | frames where Ours is lower |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name in means["scan_mm"][1]:
+        cells = []
+        for metric in FIG7_METRICS:
+            values, ours = means[metric][1][name], means[metric][1]["Ours"]
+            form = "{:.2f}" if metric == "scan_mm" else "{:.4f}"
+            cells.append(form.format(sum(values) / len(values)))
+            wins = sum(o < v for o, v in zip(ours, values, strict=True))
+            cells.append("" if name == "Ours" else f"{wins} of {len(values)}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def fig7_plots(result: Evaluation, out: Path) -> list[Path]:
+    """The PNGs of Fig. 7: each metric against the frame, one line per predictor."""
+    paths = []
+    for metric, label in FIG7_METRICS.items():
+        frames, values = per_frame(result, metric)
+        path = out / f"evaluate_fig7_{metric}.png"
+        title = "the extrapolation motion, one rollout"
+        paths.append(viz.error_per_frame(values, frames, path, ylabel=label, title=title))
+    return paths
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--max-rollouts", type=int, default=None, help="per split; writes nothing")
@@ -115,11 +173,20 @@ def main(argv=None) -> int:
                    "evaluate_summary": summary_table(result)}  # fmt: skip
         for name, table in written.items():
             results.write(name, table, command, wall, cpu)
-        print(f"wrote {result.plot(results.RESULTS / 'evaluate.png')}")
+        with viz.distinct_lines():
+            print(f"wrote {result.plot(results.RESULTS / 'evaluate.png')}")
         print(f"wrote {result.save(results.RESULTS / 'evaluate.json')}")
         spot = evaluate_shipped(progress=True, jobs=args.jobs, cache=cache, **SPOT)
         print(spot.markdown().split("\n\n")[0])
         print(f"wrote {spot.save(results.RESULTS / 'evaluate_spot.json')}")
+        t1, c1 = time.perf_counter(), results.cpu_seconds()
+        fig7 = evaluate_shipped(progress=True, jobs=args.jobs, cache=cache, **FIG7)
+        results.write("evaluate_fig7", fig7_table(fig7), command,
+                      time.perf_counter() - t1, results.cpu_seconds() - c1)  # fmt: skip
+        print(fig7_table(fig7))
+        print(f"wrote {fig7.save(results.RESULTS / 'evaluate_fig7.json')}")
+        for path in fig7_plots(fig7, results.RESULTS):
+            print(f"wrote {path}")
     return 0
 
 

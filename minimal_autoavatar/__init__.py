@@ -26,6 +26,8 @@ The other rows of Table 1, each a configuration of the shared parts or a model o
     embeddings.py  Sec. 4.1   G-embed and L-embed: autoregression of learned latent codes
     snarf.py       Sec. 4.1   SNARF: a canonical surface posed by a forward skinning field,
                               canonical correspondences by Broyden's method
+    softsmpl.py    Fig. 7     SoftSMPL: a GRU over the fitted poses predicting the template's
+                              soft-tissue offsets, trained on registrations
 
 Around it: ``pretrained.py`` (the shipped models: export, load, check), ``cli.py`` (the
 command line, ``python -m minimal_autoavatar``), ``viz.py`` (figures that render headless),

@@ -8,11 +8,14 @@ same metrics:
 * ``Hold``: the template posed at p_{t+1} and displaced along its normals by the last observed
   heights, the missing ones filled from their neighbours (`encoding.fill_missing_heights`):
   the simplest autoregressive model, whose state never changes;
-* the pose-only models of Table 1, ``Pose`` and ``Pose+dPose`` (each frame from its poses);
-* the full model (``Ours``), rolled out on its own heights.
+* the pose-only models of Table 1, ``Pose``, ``Pose+dPose``, ``PoseTCN``, ``SNARF`` and
+  ``SoftSMPL`` (each frame from its poses);
+* the latent-space autoregressions ``G-embed`` and ``L-embed`` (`embeddings`);
+* the full model (``Ours``, and ``Ours (paper inputs)``), rolled out on its own heights.
 
 Each predictor gives, at every step of a rollout, heights (V,) and a mesh: marching cubes on
-the predicted SDF for the learned models, the displaced template for the two references.
+the predicted SDF for the SDF models, the displaced template for the two references, the
+predicted mesh itself for SoftSMPL (its heights found on it by ray casting).
 Per step k the metrics are
 
 * ``scan_mm``: the paper's scan-to-prediction distance (`metrics.scan_to_mesh_distance`), with
@@ -24,7 +27,8 @@ Per step k the metrics are
   step k - 1 to step k): ``volume_scan`` against the raw scan (the paper's reference),
   ``volume_true`` against the true surface, and ``volume_floor``, the true surface's own
   error against the scan (the floor of ``volume_scan``). Inside a learned model's surface is
-  where its SDF is negative; inside Template's and Hold's, inside their closed meshes.
+  where its SDF is negative; inside Template's, Hold's and SoftSMPL's, inside their closed
+  meshes.
 
 and per rollout, over its first 8 steps (`dynamics_stats`, on the vertices whose heights are
 found in all 8 frames): ``corr``, on the soft regions, the correlation of the frame-to-frame
@@ -78,6 +82,7 @@ from minimal_autoavatar.metrics import (
 from minimal_autoavatar.model import FROZEN_PARTS, AutoAvatar
 from minimal_autoavatar.observer import signed_heights_from_mesh
 from minimal_autoavatar.rollout import predicted_mesh, rollout
+from minimal_autoavatar.softsmpl import MeshPrediction
 from minimal_autoavatar.targets import scan_heights
 
 __all__ = [
@@ -117,7 +122,7 @@ class Reference:
 
 def predictor_name(predictor) -> str:
     """The name a predictor has in the tables: Template, Hold, Pose, Pose+dPose, PoseTCN,
-    G-embed, L-embed, SNARF, Ours, or "Ours (paper inputs)" for the full model with the
+    G-embed, L-embed, SNARF, SoftSMPL, Ours, or "Ours (paper inputs)" for the full model with the
     paper's inputs (T = 3 frames of heights and poses, no skin acceleration; the tutorial's
     Ours has more)."""
     if isinstance(predictor, Reference):
@@ -506,6 +511,16 @@ class Evaluation:
         plt.close(fig)
         return path
 
+    def by_step(self, metric: str, split: str) -> tuple[list[int], dict[str, list[float]]]:
+        """(the steps k at which ``metric`` has a value on ``split``, {predictor: its value
+        at each of them}): one long rollout's metric frame by frame, frame start + k - 1
+        (`pretrained.FIG7`, the paper's Fig. 7)."""
+        rows = [r for r in self.steps if r["split"] == split and not math.isnan(r[metric])]
+        ks = sorted({r["k"] for r in rows})
+        cell = {(r["predictor"], r["k"]): r[metric] for r in rows}
+        names = dict.fromkeys(r["predictor"] for r in rows)
+        return ks, {name: [cell.get((name, k), math.nan) for k in ks] for name in names}
+
     def wide(self, metric: str) -> list[dict]:
         """The rows of Table 1 (a) (``metric`` "scan_mm") or (b) ("volume_scan"), as the
         paper lays them out: one per split and predictor, a column per rollout length, then
@@ -664,13 +679,14 @@ def rollout_predictor(
 
     scan_h: (N, V) the sequence's heights on the raw scans (`targets.scan_heights`).
 
-    predictor: a `Reference` or an `AutoAvatar` (pose-only models predict every frame from
+    predictor: a `Reference` or a learned model (pose-only models predict every frame from
     its poses; the full model rolls out on its own heights, features of FROZEN_PARTS frozen;
     G-embed and L-embed fit the codes of the T frames before ``start`` to their scans, then
     roll out on their own codes).
-    mesh_steps: the steps k (1-based) whose mesh to return, at ``resolution``. probes:
-    {k: points (P, 3)} to test for inside at step k: the SDF's sign (a learned model) or the
-    closed displaced template (`metrics.inside_closed_mesh`). clock: charged by `STAGES`.
+    mesh_steps: the steps k (1-based) whose mesh to return, at ``resolution`` (SoftSMPL's
+    and the references' meshes are their own). probes: {k: points (P, 3)} to test for
+    inside at step k: the SDF's sign (an SDF model) or the closed mesh (the displaced
+    template, SoftSMPL's: `metrics.inside_closed_mesh`). clock: charged by `STAGES`.
     heights_steps: the steps whose heights are needed (default: all); a pose-only model
     predicts only those and the steps of ``mesh_steps`` and ``probes``, and the full model
     searches for the heights of those alone when it feeds back its prior heights
@@ -701,6 +717,14 @@ def rollout_predictor(
         return torch.stack(heights), meshes, inside
 
     def measure(k, pred):
+        if isinstance(pred, MeshPrediction):  # SoftSMPL's mesh, as the references' meshes
+            mesh = pred.numpy()
+            if k in mesh_steps:
+                meshes[k] = mesh
+            if k in probes:
+                with clock("volume (prediction)"):
+                    inside[k] = inside_closed_mesh(probes[k], *mesh)
+            return
         if k in mesh_steps:
             with clock("meshing"):
                 meshes[k] = predicted_mesh(pred, resolution)

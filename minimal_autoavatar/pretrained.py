@@ -3,11 +3,12 @@
 ``minimal_autoavatar/models/<name>.pt`` is the training config ``<name>`` (`train.CONFIGS`)
 trained on this repository's tutorial dataset: ``tutorial``, the full model, and the
 baselines of Table 1 trained at about the same budget on the same data (`SHIPPED_NAMES`):
-the pose-only ``tutorial_pose``, ``tutorial_pose_dpose`` and ``tutorial_posetcn`` (PoseTCN,
-16 poses), the latent-space autoregressions ``tutorial_gembed`` and ``tutorial_lembed``
-(G-embed, L-embed: `embeddings`), and ``tutorial_paper_inputs``, the full model with the
-paper's inputs. Each is made by two commands (``make model``, ``make baselines`` and ``make
-table1`` run them):
+the published systems ``tutorial_snarf`` (SNARF: `snarf`) and ``tutorial_softsmpl``
+(SoftSMPL, trained on registrations: `softsmpl`), the pose-only ``tutorial_pose``,
+``tutorial_pose_dpose`` and ``tutorial_posetcn`` (PoseTCN, 16 poses), the latent-space
+autoregressions ``tutorial_gembed`` and ``tutorial_lembed`` (G-embed, L-embed:
+`embeddings`), and ``tutorial_paper_inputs``, the full model with the paper's inputs. Each
+is made by two commands (``make model``, ``make baselines`` and ``make table1`` run them):
 
     python -m minimal_autoavatar train --config tutorial
     python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
@@ -52,6 +53,7 @@ __all__ = [
     "CHECK",
     "CODE_FIT",
     "SPOT",
+    "FIG7",
     "shipped_path",
     "export_model",
     "shipped_weights",
@@ -68,6 +70,8 @@ SHIPPED = MODELS / "tutorial.pt"
 # the full model, then the others in the order of the paper's Table 1
 SHIPPED_NAMES = (
     "tutorial",
+    "tutorial_snarf",
+    "tutorial_softsmpl",
     "tutorial_pose",
     "tutorial_pose_dpose",
     "tutorial_posetcn",
@@ -85,6 +89,12 @@ CODE_FIT = dict(iterations=10, lr=3e-2)
 # experiment records beside its tables so that notebook 07 can re-run it and compare
 SPOT = dict(splits=("extrapolation",), steps=(1, 2, 4, 8), resolution=None, volume=False,
             max_rollouts=1)  # fmt: skip
+# The paper's Fig. 7: the full model beside the two published systems, frame by frame, on one
+# long rollout of the motion none of them saw (60 frames of the extrapolation motion from
+# frame 20, 2 s; SNARF's meshes, heights and inside tests cost about 7 s a frame), both
+# metrics (`evaluate_shipped`'s keyword arguments)
+FIG7 = dict(names=("tutorial_snarf", "tutorial_softsmpl", "tutorial"), splits=("extrapolation",),
+            steps=tuple(range(1, 61)), resolution=128, max_rollouts=1)  # fmt: skip
 
 
 def shipped_path(name: str = "tutorial") -> Path:
@@ -225,16 +235,21 @@ def evaluate_shipped(
     jobs: int = 1,
     splits=("interpolation", "extrapolation"),
     volume: bool = True,
+    names=SHIPPED_NAMES,
 ) -> Evaluation:
-    """Table 1 on the tutorial data: Template, Hold and every shipped model (the baselines in
-    the paper's order, then the full model) on the same rollouts of both splits, both
-    metrics (`evaluate.evaluate`, its arguments; ``jobs`` rollouts at once). ``SPOT`` as
-    keyword arguments is the experiment's spot check."""
+    """Table 1 on the tutorial data: Template, Hold and the shipped models ``names`` (default
+    all; the baselines in the paper's order, then the full model) on the same rollouts of
+    both splits, both metrics (`evaluate.evaluate`, its arguments; ``jobs`` rollouts at
+    once). ``SPOT`` as keyword arguments is the experiment's spot check, ``FIG7`` its
+    frame-by-frame comparison."""
     from data_synth.dataset import Dataset
 
+    unknown = [n for n in names if n not in SHIPPED_NAMES]
+    if unknown or not names:
+        raise ValueError(f"names must be some of {list(SHIPPED_NAMES)}, got {list(names)}.")
     dataset = dataset or Dataset("tutorial")
-    shipped = {name: load_shipped(name, dataset) for name in SHIPPED_NAMES}
-    loaded = [shipped[name] for name in (*SHIPPED_NAMES[1:], SHIPPED_NAMES[0])]
+    shipped = {name: load_shipped(name, dataset) for name in SHIPPED_NAMES if name in names}
+    loaded = [shipped[n] for n in (*SHIPPED_NAMES[1:], SHIPPED_NAMES[0]) if n in names]
     subject = loaded[0][1]["config"]["subject"]
     tpl = dataset.template(subject)
     models = [model for model, _ in loaded]

@@ -34,7 +34,11 @@ learning rates of the paper for the ``paper`` config. Configurations (`CONFIGS`)
 * ``tutorial_snarf``: Table 1's SNARF row (`snarf`: a canonical surface posed by a learned
   forward skinning field through root finding), on the same data and scans with Eq. (3)
   and the tutorial's heights loss, as many iterations as the full model's training time
-  buys it. Not shipped yet: ``python -m minimal_autoavatar train --config tutorial_snarf``.
+  buys it.
+* ``tutorial_softsmpl``: the paper's Fig. 7 comparison, SoftSMPL (`softsmpl`: a GRU over the
+  fitted poses predicting the template's soft-tissue offsets), trained on the registrations
+  of the same clips (the true surface in template topology, which no real scan gives)
+  unposed with their own poses, instead of the scans. Both are shipped beside the others.
 * ``paper``: the paper's sizes, point counts, iterations and learning rates, on the
   ``full`` dataset; for a GPU.
 
@@ -96,6 +100,12 @@ from minimal_autoavatar.losses import (
 from minimal_autoavatar.model import AutoAvatar, ModelConfig, model_config
 from minimal_autoavatar.posetcn import PoseTCNAvatar, PoseTCNConfig, posetcn_config
 from minimal_autoavatar.snarf import SnarfAvatar, SnarfConfig
+from minimal_autoavatar.softsmpl import (
+    SoftSmplAvatar,
+    SoftSmplConfig,
+    registration_loss,
+    registration_offsets,
+)
 from minimal_autoavatar.targets import scan_heights
 
 __all__ = [
@@ -124,10 +134,11 @@ __all__ = [
 ]
 
 CHECKPOINT_FORMAT = 1
-LOSS_NAMES = ("L_s", "L_n", "L_igr", "L_o", "L_hp", "L_hs", "L_z", "total")
+LOSS_NAMES = ("L_s", "L_n", "L_igr", "L_o", "L_hp", "L_hs", "L_z", "L_reg", "total")
 # What a stage can train on: Eq. (3), the two terms of the heights loss (not in the paper),
-# and, for G-embed and L-embed, the next code of the dynamics (`embeddings`)
-LOSSES = ("igr", "prior", "sdf", "latent")
+# for G-embed and L-embed the next code of the dynamics (`embeddings`), and for SoftSMPL
+# the registrations (`softsmpl.registration_loss`)
+LOSSES = ("igr", "prior", "sdf", "latent", "registration")
 # The parts of the network (`model.AutoAvatar` attributes) a stage can leave untrained
 PARTS = ("encoder", "decoder")
 
@@ -147,7 +158,9 @@ class StageConfig:
         scan's heights: no decoder evaluated, the cheapest); "sdf", `heights_loss` (L_hs,
         the SDF along the observer rays); the last two are not in the paper. For G-embed
         and L-embed (`embeddings`), "prior" and "sdf" auto-decode every training frame
-        from its own code, and "latent" (alone) trains the dynamics on the codes (L_z).
+        from its own code, and "latent" (alone) trains the dynamics on the codes (L_z);
+        "registration" (alone, SoftSMPL's) the predicted mesh on the frame's registration
+        (L_reg, `softsmpl.registration_loss`).
     frozen: the parts of the network this stage does not train (`PARTS`): ("encoder",)
         trains the decoder alone, to read back the prior heights that the encoder learnt in
         the stages before without changing them (the encoder's features still feed it).
@@ -182,6 +195,11 @@ class StageConfig:
         if not self.losses or any(x not in LOSSES for x in self.losses):
             raise ValueError(
                 f"StageConfig.losses must be a non-empty tuple of {LOSSES}, got {self.losses!r}."
+            )
+        if "registration" in self.losses and len(self.losses) > 1:
+            raise ValueError(
+                "StageConfig.losses: 'registration' (a SoftSMPL model's) trains alone, got "
+                f"{self.losses!r}."
             )
         if any(x not in PARTS for x in self.frozen) or set(self.frozen) == set(PARTS):
             raise ValueError(
@@ -246,6 +264,9 @@ HEIGHTS_HISTORY = 12
 # both heights losses), then the dynamics alone, which are cheap
 EMBED_ITERATIONS = (3000, 1000, 6000)
 SNARF_ITERATIONS = (750, 200)
+# SoftSMPL's stages: a step costs about 20 ms, so that these take about half the full model's
+# time (its loss has flattened by then)
+SOFTSMPL_ITERATIONS = (20000, 5000)
 
 
 def _tutorial(name: str, variant: str) -> TrainConfig:
@@ -309,6 +330,17 @@ def _tutorial(name: str, variant: str) -> TrainConfig:
     )  # fmt: skip
 
 
+def _published(name: str, model, iterations, lrs, losses, checkpoint_every: int) -> TrainConfig:
+    """A published system's recipe (SNARF, SoftSMPL): its own objectives in stages of the given
+    iterations and learning rates, on the tutorial data of the other rows."""
+    stages = tuple(
+        StageConfig(n, lr, TUTORIAL_STAGE1, losses=losses)
+        for n, lr in zip(iterations, lrs, strict=True)
+    )
+    return TrainConfig(name=name, dataset="tutorial", subject="B", model=model, stages=stages,
+                       checkpoint_every=checkpoint_every)  # fmt: skip
+
+
 CONFIGS: dict[str, TrainConfig] = {
     "tiny": TrainConfig(
         name="tiny",
@@ -329,18 +361,25 @@ CONFIGS: dict[str, TrainConfig] = {
     "tutorial_gembed": _tutorial("tutorial_gembed", "G-embed"),
     # SNARF (`snarf`): Eq. (3) on the raw scans with the tutorial's heights loss, as many
     # iterations as the full model's training time buys it (benchmarks/training_speed.py)
-    "tutorial_snarf": TrainConfig(
-        name="tutorial_snarf",
-        dataset="tutorial",
-        subject="B",
-        model=SnarfConfig(),
-        stages=(
-            StageConfig(SNARF_ITERATIONS[0], 3e-4, TUTORIAL_STAGE1, losses=("igr", "sdf")),
-            StageConfig(SNARF_ITERATIONS[1], 1e-4, TUTORIAL_STAGE1, losses=("igr", "sdf")),
-        ),
+    "tutorial_snarf": _published(
+        "tutorial_snarf",
+        SnarfConfig(),
+        SNARF_ITERATIONS,
+        (3e-4, 1e-4),
+        ("igr", "sdf"),
         checkpoint_every=100,
     ),  # fmt: skip
     "tutorial_lembed": _tutorial("tutorial_lembed", "L-embed"),
+    # SoftSMPL (`softsmpl`): the registrations of the same clips, not their scans, unposed with
+    # their own (the true) poses
+    "tutorial_softsmpl": _published(
+        "tutorial_softsmpl",
+        SoftSmplConfig(),
+        SOFTSMPL_ITERATIONS,
+        (1e-3, 1e-4),
+        ("registration",),
+        checkpoint_every=1000,
+    ),  # fmt: skip
     "paper": TrainConfig(
         name="paper",
         dataset="full",
@@ -381,6 +420,8 @@ FORWARD_MODULES = (
 ARCHITECTURES = (
     (PoseTCNConfig, PoseTCNAvatar, ("minimal_autoavatar.posetcn",)),
     (SnarfConfig, SnarfAvatar, ("minimal_autoavatar.snarf",)),
+    # SoftSMPL's input is PoseTCN's of a vertex every joint moves
+    (SoftSmplConfig, SoftSmplAvatar, ("minimal_autoavatar.softsmpl", "minimal_autoavatar.posetcn")),
     # the test-time fit of the history's codes (with the heights losses) is part of a rollout
     (
         EmbeddingConfig,
@@ -472,7 +513,9 @@ class Frames:
     A step predicting frame u needs heights u-T .. u-1 and poses u-T .. u inside the same
     clip; a rollout of r steps also needs frames u+1 .. u+r-1. `pairs(r)` lists the target
     frames u for which all of that lies in a clip of the split; `sequence(motion)` and
-    `heights(motion)` give the capture and its signed heights (`targets.scan_heights`).
+    `heights(motion)` give the capture and its signed heights (`targets.scan_heights`),
+    `registration_offsets(motion, targets)` its registrations as a SoftSMPL model learns them
+    (`softsmpl.registration_offsets`).
     """
 
     def __init__(self, dataset: Dataset, subject: str, history: int, split: str = "train"):
@@ -484,6 +527,7 @@ class Frames:
         self.clips = [c for c in dataset.splits[split] if c.subject == subject]
         self.sequences = {c.motion: dataset.sequence(subject, c.motion) for c in self.clips}
         self.scan_heights = {c.motion: scan_heights(dataset, subject, c.motion) for c in self.clips}
+        self._registrations: dict[tuple[str, str], torch.Tensor] = {}
 
     def pairs(self, rollout: int, history: int | None = None) -> list[tuple[str, int]]:
         """The target frames of a rollout of ``rollout`` steps after ``history`` frames
@@ -500,6 +544,25 @@ class Frames:
     def heights(self, motion: str) -> torch.Tensor:
         return self.scan_heights[motion]
 
+    def registration_offsets(self, motion: str, targets: str = "registration") -> torch.Tensor:
+        """(N, V, 3) metres, every frame of the sequence (computed once): its registrations
+        (the true surface in template topology) unposed into rest offsets of the template
+        with the registration's own pose (``targets`` "registration": the true pose, which a
+        fit to a registration recovers) or the pose fitted to the scan ("fitted")."""
+        key = (motion, targets)
+        if key not in self._registrations:
+            if targets == "registration":
+                truth = self.dataset.oracle(self.subject, motion)
+                quats, trans = truth.true_quats, truth.true_trans
+            else:
+                seq = self.sequence(motion)
+                quats, trans = seq.fit_quats, seq.fit_trans
+            self._registrations[key] = registration_offsets(
+                self.dataset.template(self.subject),
+                self.dataset.true_surface(self.subject, motion), quats, trans,
+            )  # fmt: skip
+        return self._registrations[key]
+
 
 def training_step(
     model: AutoAvatar,
@@ -508,10 +571,12 @@ def training_step(
     u: int,
     stage: StageConfig,
     generator: torch.Generator,
+    registration_offsets: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """The losses of one iteration: ``stage.rollout`` steps from target frame u of ``seq``.
     scan_h: (N, V) the sequence's heights on the raw scans (the history of the first step,
-    and the targets).
+    and the targets). registration_offsets: (N, V, 3) the sequence's registrations as rest
+    offsets, the targets of the "registration" loss (`Frames.registration_offsets`).
 
     Step s predicts frame u + s from heights that are ground truth for s = 0 and, for later
     steps, end with the model's own detached predictions; the loss terms are averaged over
@@ -526,6 +591,13 @@ def training_step(
         return terms
     T = model.history
     c = model.config
+    if "registration" in stage.losses:  # SoftSMPL: the frame's mesh on its registration
+        if registration_offsets is None:
+            raise ValueError("the 'registration' loss needs the sequence's registrations.")
+        pred = model.predict(None, seq.fit_quats[u - T : u + 1], seq.fit_trans[u - T : u + 1])
+        terms = {k: torch.zeros((), device=device) for k in LOSS_NAMES}
+        terms["L_reg"] = terms["total"] = registration_loss(pred, registration_offsets[u])
+        return terms
     H = scan_h[u - T : u].to(device) if model.uses_heights else None
     if H is not None and stage.history_noise > 0:
         H = history_noise(H, model.faces, stage.history_noise, c.h_min, generator)
@@ -916,8 +988,10 @@ def train(
                 t0 = time.perf_counter()
                 motion, u = pairs[int(torch.randint(len(pairs), (1,), generator=generator))]
                 terms = training_step(
-                    model, frames.sequence(motion), frames.heights(motion), u, stage, generator
-                )
+                    model, frames.sequence(motion), frames.heights(motion), u, stage, generator,
+                    frames.registration_offsets(motion, config.model.targets)
+                    if "registration" in stage.losses else None,
+                )  # fmt: skip
                 optimizer.zero_grad(set_to_none=True)
                 terms["total"].backward()
                 optimizer.step()

@@ -28,6 +28,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 _BACKEND: str | None = None
@@ -130,6 +131,25 @@ def polydata(verts, faces):
     v = np.asarray(verts.detach().cpu() if hasattr(verts, "detach") else verts, dtype=np.float32)
     f = np.asarray(faces.cpu() if hasattr(faces, "cpu") else faces, dtype=np.int64)
     return pv.PolyData(v, np.hstack([np.full((len(f), 1), 3), f]).ravel())
+
+
+# One colour per predictor of Table 1, in the order `pretrained.evaluate_shipped` lists them
+# (Template, Hold, SNARF, SoftSMPL, Pose, Pose+dPose, PoseTCN, G-embed, L-embed, Ours (paper
+# inputs), Ours): matplotlib's default cycle has ten, and the eleventh line would take the
+# first one's colour
+LINE_COLORS = ("#7f7f7f", "#bcbd22", "#8c564b", "#e377c2", "#9467bd", "#17becf", "#2ca02c",
+               "#ff7f0e", "#1f77b4", "#000080", "#d62728", "#4d4d4d")  # fmt: skip
+
+
+@contextmanager
+def distinct_lines():
+    """matplotlib's colour cycle inside the block: `LINE_COLORS`, one colour for each of up to
+    twelve lines (`evaluate.Evaluation.plot` draws one per predictor)."""
+    import matplotlib
+    from cycler import cycler
+
+    with matplotlib.rc_context({"axes.prop_cycle": cycler(color=LINE_COLORS)}):
+        yield
 
 
 def error_per_frame(

@@ -306,3 +306,61 @@ def test_evaluation_stages_add_up_over_the_processes():
         assert walls[rest] == jobs * 300 - stages
         assert sum(w for s, w in walls.items() if s != "all") == walls["all"] == jobs * 300
         assert len(rows) == len(STAGES) + 2  # the stages, the rest, all
+
+
+def test_fig7_reads_one_rollout_frame_by_frame():
+    """benchmarks/evaluate.py's Fig. 7: the rows of one long rollout become each predictor's
+    values at frames start + k - 1 (`Evaluation.by_step`), the volume change from step 2 on,
+    and the table counts the frames at which the full model is the lower."""
+    from minimal_autoavatar.evaluate import Evaluation
+
+    script = _script("evaluate")
+    rows = []
+    for k in (1, 2, 3):
+        for name, scan in (("SoftSMPL", 5.0), ("Ours", 4.0 + k)):  # Ours closer at k = 1 only
+            vol = float("nan") if k == 1 else 0.01 * k
+            rows.append({"predictor": name, "split": "extrapolation", "k": k, "scan_mm": scan,
+                         "volume_scan": vol - (0.001 if name == "Ours" else 0.0)})  # fmt: skip
+    result = Evaluation(steps=rows)
+    start = script.fig7_start()
+    frames, values = script.per_frame(result, "scan_mm")
+    assert frames == [start, start + 1, start + 2]
+    assert values == {"SoftSMPL": [5.0, 5.0, 5.0], "Ours": [5.0, 6.0, 7.0]}
+    frames, values = script.per_frame(result, "volume_scan")
+    assert frames == [start + 1, start + 2] and len(values["Ours"]) == 2
+    table = script.fig7_table(result)
+    soft = next(line for line in table.splitlines() if line.startswith("| SoftSMPL"))
+    # scan: Ours lower at no frame (5 = 5, then 6, 7); volume: lower at both
+    assert soft.split(" | ")[2] == "0 of 3" and soft.split(" | ")[4].startswith("2 of 2")
+
+
+def test_softsmpl_targets_measures_the_error_along_the_normals(tiny_dataset):
+    """benchmarks/softsmpl_targets.py's measure: zero for the true surface itself, 1 mm for it
+    moved 1 mm along the fitted template's normals, the same 1 mm for a tangential move too."""
+    from data_synth.body import pose_template
+
+    script = _script("softsmpl_targets")
+    tpl = tiny_dataset.template("B")
+    pairs = script.frames(tiny_dataset, "B", "extrapolation", history=3)[:3]
+    assert pairs and all(a >= 3 for _, a in pairs)
+
+    def moved(by, tangent=0.0):
+        def verts_of(motion, a):
+            seq = tiny_dataset.sequence("B", motion)
+            _, n = pose_template(tpl, seq.fit_quats[a], seq.fit_trans[a])
+            truth = tiny_dataset.true_surface("B", motion)[a]
+            side = torch.linalg.cross(n, torch.tensor([0.0, 0.0, 1.0]).expand_as(n))
+            side = torch.nn.functional.normalize(side, dim=-1)
+            return truth + by * n + tangent * side, n
+
+        return verts_of
+
+    assert script.normal_error_mm(tiny_dataset, "B", pairs, moved(0.0)) == pytest.approx(
+        0, abs=1e-4
+    )
+    assert script.normal_error_mm(tiny_dataset, "B", pairs, moved(1e-3)) == pytest.approx(
+        1, rel=1e-3
+    )
+    assert script.normal_error_mm(tiny_dataset, "B", pairs, moved(1e-3, 5e-3)) == pytest.approx(
+        1, rel=1e-3
+    )

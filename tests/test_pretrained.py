@@ -74,10 +74,11 @@ def test_missing_shipped_model_says_how_to_make_it(monkeypatch, tmp_path):
 # which the claims below are tested on; the next test re-runs its spot check live, so the
 # record is not taken on trust
 RECORDED = Path(__file__).resolve().parent.parent / "benchmarks" / "results"
-# the shipped models whose rollouts cost no test-time fit (G-embed and L-embed fit the codes of
-# every rollout's history first: notebook 07 re-runs them too)
-SPOT_CHECKED = ("tutorial", "tutorial_pose", "tutorial_pose_dpose", "tutorial_posetcn",
-                "tutorial_paper_inputs")  # fmt: skip
+# the shipped models whose rollouts cost no test-time fit and no root finding (G-embed and
+# L-embed fit the codes of every rollout's history first, SNARF finds the canonical points of
+# every height search: notebook 07 re-runs them too)
+SPOT_CHECKED = ("tutorial", "tutorial_softsmpl", "tutorial_pose", "tutorial_pose_dpose",
+                "tutorial_posetcn", "tutorial_paper_inputs")  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +89,7 @@ def recorded():
 def test_the_recorded_table_is_what_the_shipped_models_give_now(tutorial, shipped):
     """The spot check `make evaluate` records beside Table 1 (`pretrained.SPOT`: the first
     extrapolation rollout, heights after 1, 2, 4 and 8 steps, and their dynamics), re-run
-    with Hold and five shipped models: the same numbers as the record, and as Table 1's own
+    with Hold and six shipped models: the same numbers as the record, and as Table 1's own
     rollouts of that start (the record was made by the code and models of today)."""
     spot = Evaluation.load(RECORDED / "evaluate_spot.json")
     tpl = tutorial.template("B")
@@ -128,6 +129,23 @@ def test_full_model_beats_the_pose_only_models(recorded):
                 ours = recorded.value("Ours", split, k, metric)
                 for pose in ("Pose", "Pose+dPose", "PoseTCN"):
                     assert ours < recorded.value(pose, split, k, metric), (split, k, pose)
+
+
+def test_the_published_systems_beat_the_template_and_lose_to_the_full_model(recorded):
+    """SNARF and SoftSMPL are closer to the scans than the bare template at every rollout
+    length on both splits (they learn the subject's shape), and farther than the full model
+    after 1 to 8 steps, against the scans and against the true surface (the paper: ahead of
+    SNARF at every length)."""
+    for split in ("interpolation", "extrapolation"):
+        for k in (1, 2, 4, 8, 16, 30):
+            template = recorded.value("Template", split, k)
+            for name in ("SNARF", "SoftSMPL"):
+                assert recorded.value(name, split, k) < template, (name, split, k)
+        for k in (1, 2, 4, 8):
+            for metric in ("scan_mm", "oracle_mm"):
+                ours = recorded.value("Ours", split, k, metric)
+                for name in ("SNARF", "SoftSMPL"):
+                    assert ours < recorded.value(name, split, k, metric), (name, split, k)
 
 
 @pytest.mark.parametrize("split", ["interpolation", "extrapolation"])
