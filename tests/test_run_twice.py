@@ -246,8 +246,8 @@ def test_evaluate_twice_writes_the_same_tables(tmp_path, capsys):
     argv += ["--steps", "1", "2"]
     assert cli(argv) == 0
     out = capsys.readouterr().out
-    names = ("Template", "Hold", "Pose", "Pose+dPose", "PoseTCN", "G-embed", "L-embed",
-             "Ours (paper inputs)", "Ours")  # fmt: skip
+    names = ("Template", "Hold", "SNARF", "SoftSMPL", "Pose", "Pose+dPose", "PoseTCN", "G-embed",
+             "L-embed", "Ours (paper inputs)", "Ours")  # fmt: skip
     for name in names:
         assert f"| {name} |" in out, name
     first = _files(tmp_path)
@@ -258,9 +258,10 @@ def test_evaluate_twice_writes_the_same_tables(tmp_path, capsys):
     assert "**(a) mean scan-to-prediction distance" in md and "**(b) mean squared error" in md
     # a row per table and split, and one per split in the dynamics table
     assert md.count("| Ours |") == 2 * 2 + 2 and md.count("| Ours | interpolation |") == 1
-    assert len((tmp_path / "steps.csv").read_text().splitlines()) == 1 + 9 * 2 * 2  # k = 1, 2
+    n = len(names)
+    assert len((tmp_path / "steps.csv").read_text().splitlines()) == 1 + n * 2 * 2  # k = 1, 2
     for name in ("table1a.csv", "table1b.csv"):  # a row per predictor and split
-        assert len((tmp_path / name).read_text().splitlines()) == 1 + 9 * 2
+        assert len((tmp_path / name).read_text().splitlines()) == 1 + n * 2
     assert any(n.startswith("cache/") for n in first)  # the rollouts, read by the second run
     assert cli(argv) == 0
     again = capsys.readouterr().out
