@@ -13,8 +13,10 @@
 #   make baselines  the same for the baselines of Table 1 (SNARF, SoftSMPL, Pose, Pose+dPose,
 #                   PoseTCN, G-embed, L-embed and the full model with the paper's inputs)
 #   make table1     the experiment: trains and exports every shipped model that is missing
-#                   (JOBS=2 at a time, one thread each), then `make evaluate`, whose cache
-#                   makes a re-run after adding a model cost that model's rollouts only
+#                   (JOBS=2 at a time, one thread each; each export evaluates its model into
+#                   the evaluation's cache, CACHE), then `make evaluate`, which reads those
+#                   records and evaluates what no export did (Template, Hold): a re-run after
+#                   adding a model costs that model's training and rollouts only
 #   make evaluate   every shipped model beside Template and Hold, both metrics of Table 1, the
 #                   rollouts on all cores: benchmarks/results/evaluate.md (Table 1 (a), copied
 #                   into README.md and benchmarks/RESULTS.md), evaluate_volume.md (b),
@@ -29,11 +31,15 @@ VENV ?= .venv
 TORCH ?= torch>=2.2
 RESTART ?=
 JOBS ?= 2
+TEST_JOBS ?= auto
 # every shipped model (pretrained.SHIPPED_NAMES), the longest to train first, so that JOBS=2
 # trainings at a time finish together
 SHIPPED := tutorial_lembed tutorial_gembed tutorial_posetcn tutorial_snarf tutorial_paper_inputs \
 	tutorial tutorial_pose_dpose tutorial_pose tutorial_softsmpl
 MODELS := minimal_autoavatar/models
+# the experiment's evaluation cache: an export evaluates its model into it, make evaluate
+# reads those records instead of evaluating the model again
+CACHE ?= outputs/table1/cache
 NOTEBOOKS ?=
 BIN := $(VENV)/bin
 TRAIN_FLAGS := $(if $(filter 1 yes true,$(RESTART)),--restart)
@@ -56,7 +62,7 @@ $(VENV)/.installed: pyproject.toml
 	$(Q)touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.installed
-	@echo "setup: the test tools (the package's dev extras: pytest, nbclient, ipykernel, ruff)"
+	@echo "setup: the test tools (the package's dev extras: pytest, pytest-xdist, nbclient, ipykernel, ruff)"
 	$(Q)$(PIP) -e ".[dev]"
 	$(Q)touch $@
 
@@ -67,32 +73,40 @@ data: setup
 demo: setup
 	$(Q)$(BIN)/python -m minimal_autoavatar demo
 
+# the tests in TEST_JOBS processes (pytest-xdist; default: the cores, at most 4), one thread
+# each; the tiny dataset the unit tests share is built before them, not by two at once
 test: data setup-dev
 	$(Q)$(BIN)/python -m ruff check .
 	$(Q)$(BIN)/python -m ruff format --check .
-	$(Q)AUTOAVATAR_FAST=1 $(BIN)/python -m pytest tests
+	$(Q)$(BIN)/python -m data_synth build --preset tiny --if-needed
+	$(Q)$(BIN)/python -m minimal_autoavatar heights --preset tiny
+	$(Q)AUTOAVATAR_FAST=1 OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n $(TEST_JOBS) \
+		--maxprocesses 4 --dist worksteal tests
 
 model: data
 	$(BIN)/python -m minimal_autoavatar train --config tutorial $(TRAIN_FLAGS)
-	$(BIN)/python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
+	$(BIN)/python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt --cache $(CACHE)
 
 baselines: data
 	for c in $(filter-out tutorial,$(SHIPPED)); do \
 		$(BIN)/python -m minimal_autoavatar train --config $$c $(TRAIN_FLAGS) && \
-		$(BIN)/python -m minimal_autoavatar export-model runs/$$c/checkpoint.pt || exit 1; \
+		$(BIN)/python -m minimal_autoavatar export-model runs/$$c/checkpoint.pt --cache $(CACHE) \
+		|| exit 1; \
 	done
 
-# a missing shipped model: its training (resumed if interrupted) and export, on one thread
+# a missing shipped model: its training (resumed if interrupted) and export (its rows of
+# Table 1, into the cache), on one thread
 $(MODELS)/%.pt:
 	OMP_NUM_THREADS=1 $(BIN)/python -m minimal_autoavatar train --config $* --quiet
-	OMP_NUM_THREADS=1 $(BIN)/python -m minimal_autoavatar export-model runs/$*/checkpoint.pt
+	OMP_NUM_THREADS=1 $(BIN)/python -m minimal_autoavatar export-model runs/$*/checkpoint.pt \
+		--cache $(CACHE)
 
 table1: data
 	$(MAKE) --no-print-directory -j$(JOBS) $(SHIPPED:%=$(MODELS)/%.pt)
 	$(MAKE) --no-print-directory evaluate
 
 evaluate: data
-	$(BIN)/python benchmarks/evaluate.py
+	$(BIN)/python benchmarks/evaluate.py --cache $(CACHE)
 	$(BIN)/python benchmarks/results.py
 
 test-lab: data setup-dev

@@ -24,6 +24,7 @@ dependencies:
   - nbformat>=5.9
   # dev
   - pytest>=7.4
+  - pytest-xdist>=3.5
   - nbval>=0.11
   - nbclient>=0.9
   - ipykernel>=6.25

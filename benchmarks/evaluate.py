@@ -4,8 +4,9 @@ Every shipped model (`pretrained.SHIPPED_NAMES`) with the fitted template (Templ
 the last observed heights reposed (Hold), 1 to 30 rollout steps from every 20th frame of
 both evaluation splits of the tutorial data (`pretrained.evaluate_shipped`, meshes at
 128^3, ``--jobs`` rollouts at once, each model's rollouts kept in ``--cache``, so that a
-run after adding or retraining a model evaluates that model alone; ``--no-cache`` evaluates
-everything, for the timing of the whole): (a) the mean
+run after adding or retraining a model evaluates that model alone, and one after ``make
+table1``'s exports (``export-model --cache``) evaluates Template and Hold alone; ``--no-cache``
+evaluates everything, for the timing of the whole): (a) the mean
 scan-to-prediction distance (the heights error against the true surface in parentheses)
 and (b) the mean squared error of the volume change against the scan (against the true
 surface), each with its noise floor (the true surface against the scan) and the paper's
@@ -33,10 +34,9 @@ from pathlib import Path
 
 import results
 
-from data_synth.dataset import get_config, splits
 from minimal_autoavatar import viz
-from minimal_autoavatar.evaluate import STAGES, Evaluation, rollout_plan
-from minimal_autoavatar.pretrained import FIG7, SPOT, evaluate_shipped
+from minimal_autoavatar.evaluate import STAGES, Evaluation
+from minimal_autoavatar.pretrained import FIG7, SPOT, evaluate_shipped, fig7_rollout
 
 CACHE = results.ROOT / "outputs" / "table1" / "cache"
 
@@ -93,20 +93,11 @@ def summary_table(result, split: str = "extrapolation", steps=SUMMARY_STEPS) -> 
 FIG7_METRICS = {"scan_mm": "scan to prediction (mm)", "volume_scan": "volume change error"}
 
 
-def fig7_start() -> int:
-    """The first frame `FIG7`'s one rollout predicts (`evaluate.rollout_plan`)."""
-    clips = splits(get_config("tutorial"))
-    plan = rollout_plan(
-        clips, "B", FIG7["splits"], FIG7["steps"], max_rollouts=FIG7["max_rollouts"]
-    )
-    ((_, _, start, _, _),) = plan
-    return start
-
-
 def per_frame(result: Evaluation, metric: str) -> tuple[list[int], dict[str, list[float]]]:
     """The frames of `FIG7`'s one rollout and each predictor's ``metric`` at each of them."""
     ks, values = result.by_step(metric, FIG7["splits"][0])
-    return [fig7_start() + k - 1 for k in ks], values
+    start = fig7_rollout()[1]
+    return [start + k - 1 for k in ks], values
 
 
 def fig7_table(result: Evaluation) -> str:
@@ -114,9 +105,9 @@ def fig7_table(result: Evaluation) -> str:
     of the frames at which the full model's value is the lower (the paper's Fig. 7 claim:
     lower than SoftSMPL's "for the majority of frames")."""
     means = {m: per_frame(result, m) for m in FIG7_METRICS}
-    n_frames = len(means["scan_mm"][0])
+    frames = means["scan_mm"][0]
     lines = [
-        f"One rollout of the extrapolation motion from frame {fig7_start()}, {n_frames} frames "
+        f"One rollout of the extrapolation motion from frame {frames[0]}, {len(frames)} frames "
         "(`pretrained.FIG7`), each frame against its scan.",
         "",
         "| predictor | mean scan to prediction, mm | frames where Ours is closer | "

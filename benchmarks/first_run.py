@@ -26,7 +26,7 @@ from results import ROOT, cpu_seconds, write  # noqa: E402
 
 DONE = re.compile(r"^done in (\d+) s \((?P<steps>.*)\)\.$")
 STEPS = {  # the demo's step names -> what each does
-    "dataset": "dataset: its 3 sequences, their signed heights",
+    "dataset": "dataset: the sequences it reads, their signed heights",
     "model": "the shipped model, loaded",
     "rollout": "rollout: 40 frames, their meshes, the GIF and the error plot",
     "metrics": "metrics: the recorded ones, the quick check re-run",

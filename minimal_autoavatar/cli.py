@@ -7,7 +7,7 @@ heights         python -m minimal_autoavatar heights --preset tutorial: compute 
                 the training targets, the signed heights on every raw scan (`targets`)
 train           python -m minimal_autoavatar train --config tutorial [--device cpu|cuda|mps]
 rollout         python -m minimal_autoavatar rollout [--checkpoint FILE] --motion one_leg_loose
-export-model    python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
+export-model    python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt [--cache DIR]
 evaluate        python -m minimal_autoavatar evaluate: the shipped models beside Template and
                 Hold, 1 to 30 rollout steps, both splits, both metrics of Table 1 (Markdown, CSV
                 and a plot in outputs/evaluate; rollouts cached in outputs/evaluate/cache)
@@ -256,6 +256,7 @@ def evaluate_command(
     steps: list[int] | None = None,
     cache: Path | None = None,
     jobs: int = 1,
+    models: list[str] | None = None,
 ) -> int:
     from data_synth.dataset import Dataset
 
@@ -266,6 +267,10 @@ def evaluate_command(
     for option, value in checked + [("--steps", k) for k in steps or ()]:
         if value is not None and value < 1:
             raise UsageError(f"{option} must be at least 1, got {value}.")
+    unknown = [m for m in models or () if m not in SHIPPED_NAMES]
+    if unknown:
+        raise UsageError(f"--models must be some of {list(SHIPPED_NAMES)}, got {unknown}.")
+    names = tuple(n for n in SHIPPED_NAMES if n in models) if models else SHIPPED_NAMES
     t0 = time.perf_counter()
     ds = Dataset("tutorial", data_root)
     fast = fast_mode()
@@ -273,12 +278,12 @@ def evaluate_command(
     resolution = resolution or (64 if fast else 128)
     max_rollouts = max_rollouts or (1 if fast else None)
     print(
-        f"evaluating {', '.join(SHIPPED_NAMES)}, Template and Hold, meshes at {resolution}^3"
+        f"evaluating {', '.join(names)}, Template and Hold, meshes at {resolution}^3"
         + (f", at most {max_rollouts} rollouts per split (fast mode)" if fast else "")
         + (f"; rollouts already evaluated are read from {cache}" if cache else "")
     )
     result = evaluate_shipped(
-        ds, steps, resolution, max_rollouts, progress=True, cache=cache, jobs=jobs
+        ds, steps, resolution, max_rollouts, progress=True, cache=cache, jobs=jobs, names=names
     )
     print(result.tables())
     print(
@@ -340,7 +345,11 @@ def _same_export(target: Path, state: dict, log_csv: Path) -> bool:
 
 
 def export_command(
-    checkpoint: Path, out: Path | None, data_root: Path | None, force: bool = False
+    checkpoint: Path,
+    out: Path | None,
+    data_root: Path | None,
+    force: bool = False,
+    cache: Path | None = None,
 ) -> int:
     from .pretrained import SHIPPED_NAMES, export_model, shipped_path
     from .train import load_checkpoint
@@ -359,7 +368,7 @@ def export_command(
             "and log); nothing to do (--force exports it again)."
         )
         return 0
-    path = export_model(checkpoint, target, dataset_root=data_root)
+    path = export_model(checkpoint, target, dataset_root=data_root, cache=cache)
     print(f"wrote {path} and {path.with_suffix('.json')}")
     print(json.dumps(json.loads(path.with_suffix(".json").read_text())["metadata"], indent=1))
     return 0
@@ -430,6 +439,13 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("checkpoint", type=Path)
     e.add_argument("--out", type=Path, default=None, help="default: the shipped model's path")
     e.add_argument("--force", action="store_true", help="export even when already exported")
+    e.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="keep the evaluation's rollouts in DIR, where benchmarks/evaluate.py --cache DIR "
+        "(make evaluate) reads them instead of evaluating the model again",
+    )
 
     v = sub.add_parser("evaluate", help="every shipped model beside Template and Hold")
     v.add_argument("--out", type=Path, default=Path("outputs/evaluate"))
@@ -448,6 +464,11 @@ def main(argv: list[str] | None = None) -> int:
         "changed (default: OUT/cache)",
     )  # fmt: skip
     v.add_argument("--no-cache", action="store_true", help="evaluate everything again")
+    v.add_argument(
+        "--models", nargs="+", default=None, metavar="NAME",
+        help="some of the shipped models (default: all of them: "
+        "minimal_autoavatar.pretrained.SHIPPED_NAMES)",
+    )  # fmt: skip
     v.add_argument(
         "--jobs", type=int, default=os.cpu_count() or 1,
         help="rollouts evaluated at once, each in its own process (default: the cores)",
@@ -508,6 +529,6 @@ def _run(args) -> int:
         cache = None if args.no_cache else args.cache or args.out / "cache"
         return evaluate_command(
             args.out, args.resolution, args.max_rollouts, args.data_root, args.steps, cache,
-            args.jobs,
+            args.jobs, args.models,
         )  # fmt: skip
-    return export_command(args.checkpoint, args.out, args.data_root, args.force)
+    return export_command(args.checkpoint, args.out, args.data_root, args.force, args.cache)

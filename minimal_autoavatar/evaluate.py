@@ -863,7 +863,7 @@ class _Truth:
                     path = self._reference_path(frames[k])
                     if path is not None:
                         path.parent.mkdir(parents=True, exist_ok=True)
-                        tmp = path.with_name(path.stem + ".tmp.npz")
+                        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
                         np.savez(tmp, true=true, scan=seen)
                         os.replace(tmp, path)
         return {k: self.memo["volume", self.motion, frame] for k, frame in frames.items()}
@@ -933,7 +933,8 @@ def _cached(path: Path | None, compute, *args) -> dict:
     record = compute(*args)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
+        # a name of this process's own: two exports at once may write the same record
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(record))
         os.replace(tmp, path)
     return record

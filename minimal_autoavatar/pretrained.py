@@ -14,12 +14,14 @@ is made by two commands (``make model``, ``make baselines`` and ``make table1`` 
     python -m minimal_autoavatar export-model runs/tutorial/checkpoint.pt
 
 ``export-model`` drops the optimiser state (the file holds the weights, the config, the
-dataset's manifest hash and the code version), evaluates the model with the paper's
-protocol (`evaluate.evaluate`) and stores the results in the checkpoint's ``metadata`` and,
-readable, in ``<name>.json`` beside it, with the run's loss log (``<name>_log.csv``). It
-also records a *check*: a short evaluation (the one-step errors of the first rollouts, at
-a coarse mesh resolution) that `check_shipped` re-runs in seconds; the test suite does so
-against the current code and data.
+dataset's manifest hash and the code version), evaluates the shipped model with the paper's
+protocol (`evaluate.evaluate`, `REPORT`: Table 1's rows of this model) and stores the results
+in its ``metadata`` and, readable, in ``<name>.json`` beside it, with the run's loss log
+(``<name>_log.csv``). With ``--cache`` (the Makefile passes the experiment's) the
+evaluation's records stay where ``make evaluate`` reads them, so the table costs no second
+evaluation of the model. It also records a *check*: a short evaluation (the one-step errors
+of the first rollouts, at a coarse mesh resolution) that `check_shipped` re-runs in seconds;
+the test suite does so against the current code and data.
 
 Notebooks 05-07, ``python -m minimal_autoavatar demo`` and ``evaluate`` load them with
 `load_shipped` instead of training for minutes.
@@ -43,6 +45,7 @@ from minimal_autoavatar.train import (
     TrainConfig,
     load_checkpoint,
     load_model,
+    model_from_state,
     read_log,
     save_checkpoint,
 )
@@ -62,6 +65,7 @@ __all__ = [
     "load_tutorial_model",
     "check_shipped",
     "check_sequences",
+    "fig7_rollout",
     "evaluate_shipped",
 ]
 
@@ -81,7 +85,9 @@ SHIPPED_NAMES = (
 )
 # The quick evaluation stored at export and re-run by the tests.
 CHECK = dict(splits=("interpolation",), steps=(1,), resolution=64, max_rollouts=2)
-REPORT = dict(steps=(1, 8), resolution=128)  # the full table: `evaluate`
+# The export's evaluation: Table 1's protocol, `evaluate`'s defaults, as `make evaluate`
+# runs it (so that the export's cached records are the ones the table reads)
+REPORT = dict(steps=STEPS, resolution=128)
 # G-embed's and L-embed's test-time fit of each rollout's history codes (`evaluate.evaluate`'s
 # code_fit, `embeddings.fit_latents`): Adam's steps and learning rate
 CODE_FIT = dict(iterations=10, lr=3e-2)
@@ -123,9 +129,22 @@ def check_sequences(subject: str, preset: str = "tutorial") -> list[tuple[str, s
     reads, known before the data is built (what `Dataset`'s ``sequences`` takes)."""
     from data_synth.dataset import get_config, splits
 
-    keys = ("splits", "steps", "max_rollouts")
-    plan = rollout_plan(splits(get_config(preset)), subject, *(CHECK[k] for k in keys))
+    clips = splits(get_config(preset))
+    plan = rollout_plan(clips, subject, CHECK["splits"], CHECK["steps"],
+                        max_rollouts=CHECK["max_rollouts"])  # fmt: skip
     return sorted({(subject, motion) for _, motion, *_ in plan})
+
+
+def fig7_rollout(subject: str = "B", preset: str = "tutorial") -> tuple[str, int]:
+    """(motion, first frame predicted) of `FIG7`'s one rollout of the shipped models'
+    subject (`evaluate.rollout_plan`), known before the data is built."""
+    from data_synth.dataset import get_config, splits
+
+    clips = splits(get_config(preset))
+    plan = rollout_plan(clips, subject, FIG7["splits"], FIG7["steps"],
+                        max_rollouts=FIG7["max_rollouts"])  # fmt: skip
+    ((_, motion, start, _, _),) = plan
+    return motion, start
 
 
 def _check(model, dataset, subject: str) -> dict:
@@ -134,9 +153,13 @@ def _check(model, dataset, subject: str) -> dict:
     return {"scan_mm": row["scan_mm"], "oracle_mm": row["oracle_mm"]}
 
 
-def export_model(checkpoint, out=None, dataset_root=None, progress: bool = True) -> Path:
+def export_model(
+    checkpoint, out=None, dataset_root=None, progress: bool = True, cache=None
+) -> Path:
     """A finished run's checkpoint -> the shipped file (weights only, with metadata).
-    out: default `shipped_path` of the run's config."""
+    out: default `shipped_path` of the run's config. cache: `evaluate`'s, for the
+    evaluation of the shipped model (`REPORT`, and `FIG7`'s rollout for the models in it):
+    ``make evaluate`` then reads its records instead of evaluating the model again."""
     from data_synth.dataset import Dataset
 
     state = load_checkpoint(checkpoint)
@@ -148,11 +171,20 @@ def export_model(checkpoint, out=None, dataset_root=None, progress: bool = True)
         )
     out = Path(out) if out is not None else shipped_path(config.name)
     dataset = Dataset(config.dataset, root=dataset_root)
-    model, _ = load_model(checkpoint, dataset)
+    shipped = {k: v for k, v in state.items() if k not in ("optimizer", "generator")}
+    shipped["model"] = shipped_weights(state["model"])
+    # the model `load_shipped` will give (G-embed's and L-embed's without the training
+    # frames' codes): its cache key is the one `make evaluate` looks up
+    model, _ = model_from_state(shipped, dataset, source=checkpoint)
     t0 = time.perf_counter()
     report = evaluate(
-        [model], dataset, config.subject, progress=progress, code_fit=CODE_FIT, **REPORT
-    )
+        [model], dataset, config.subject, progress=progress, code_fit=CODE_FIT, cache=cache,
+        **REPORT,
+    )  # fmt: skip
+    fig7 = {k: v for k, v in FIG7.items() if k != "names"}
+    if cache is not None and config.name in FIG7["names"]:  # its rollout of Fig. 7, cached
+        evaluate([model], dataset, config.subject, progress=progress, code_fit=CODE_FIT,
+                 cache=cache, **fig7)  # fmt: skip
     log_csv = Path(checkpoint).parent / "log.csv"
     metadata = {
         "made_by": [
@@ -171,8 +203,6 @@ def export_model(checkpoint, out=None, dataset_root=None, progress: bool = True)
         "torch": str(torch.__version__),
         "date": time.strftime("%Y-%m-%d"),
     }
-    shipped = {k: v for k, v in state.items() if k not in ("optimizer", "generator")}
-    shipped["model"] = shipped_weights(state["model"])
     shipped.update(format=CHECKPOINT_FORMAT, metadata=metadata)
     save_checkpoint(out, shipped)
     info = {k: shipped[k] for k in ("config", "dataset", "template", "code_version", "metadata")}

@@ -128,6 +128,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "load_model",
+    "model_from_state",
     "CheckpointError",
     "read_log",
     "monitor_heights",
@@ -730,16 +731,23 @@ def load_model(
     (same preset and manifest hash), or CheckpointError says so. A checkpoint written by
     other network code (`code_version`) loads with a warning; its weights may not fit.
     """
-    state = load_checkpoint(path, map_location=device)
+    return model_from_state(load_checkpoint(path, map_location=device), dataset, device, path)
+
+
+def model_from_state(
+    state: dict, dataset: Dataset | None = None, device: str = "cpu", source="the checkpoint"
+) -> tuple[AutoAvatar, dict]:
+    """`load_model` of a checkpoint's dict already in memory (``source`` names it in the
+    errors)."""
     config = TrainConfig.from_dict(state["config"])
     if dataset is not None:
-        _check_dataset(state, dataset, path)
+        _check_dataset(state, dataset, source)
     now = code_version(modules=forward_modules(config.model))
     if state["code_version"] != now:
         warnings.warn(
-            f"{path} was written by code version {state['code_version']}, this is "
+            f"{source} was written by code version {state['code_version']}, this is "
             f"{now}: the network code has changed since it was trained.",
-            stacklevel=2,
+            stacklevel=3,
         )
     from data_synth.body import build_template
 
@@ -751,7 +759,7 @@ def load_model(
         model.load_state_dict(state["model"])
     except RuntimeError as err:
         raise CheckpointError(
-            f"the weights in {path} do not fit the network its config describes ({err})."
+            f"the weights in {source} do not fit the network its config describes ({err})."
         ) from err
     model.eval()
     meta = {k: v for k, v in state.items() if k not in ("model", "optimizer", "generator")}

@@ -312,7 +312,9 @@ def test_fig7_reads_one_rollout_frame_by_frame():
     """benchmarks/evaluate.py's Fig. 7: the rows of one long rollout become each predictor's
     values at frames start + k - 1 (`Evaluation.by_step`), the volume change from step 2 on,
     and the table counts the frames at which the full model is the lower."""
+    from data_synth.dataset import get_config, splits
     from minimal_autoavatar.evaluate import Evaluation
+    from minimal_autoavatar.pretrained import fig7_rollout
 
     script = _script("evaluate")
     rows = []
@@ -322,13 +324,17 @@ def test_fig7_reads_one_rollout_frame_by_frame():
             rows.append({"predictor": name, "split": "extrapolation", "k": k, "scan_mm": scan,
                          "volume_scan": vol - (0.001 if name == "Ours" else 0.0)})  # fmt: skip
     result = Evaluation(steps=rows)
-    start = script.fig7_start()
+    motion, start = fig7_rollout()
+    # the motion none of the models saw (the tutorial's extrapolation split), from its frame 20
+    extrapolation = splits(get_config("tutorial"))["extrapolation"]
+    assert [c.motion for c in extrapolation if c.subject == "B"] == [motion] and start == 20
     frames, values = script.per_frame(result, "scan_mm")
     assert frames == [start, start + 1, start + 2]
     assert values == {"SoftSMPL": [5.0, 5.0, 5.0], "Ours": [5.0, 6.0, 7.0]}
     frames, values = script.per_frame(result, "volume_scan")
     assert frames == [start + 1, start + 2] and len(values["Ours"]) == 2
     table = script.fig7_table(result)
+    assert f"from frame {start}, 3 frames" in table.splitlines()[0]
     soft = next(line for line in table.splitlines() if line.startswith("| SoftSMPL"))
     # scan: Ours lower at no frame (5 = 5, then 6, 7); volume: lower at both
     assert soft.split(" | ")[2] == "0 of 3" and soft.split(" | ")[4].startswith("2 of 2")

@@ -212,6 +212,8 @@ def test_evaluate_refuses_a_missing_shipped_model(tmp_path, capsys, monkeypatch)
     assert "--max-rollouts must be at least 1, got 0" in _error(capsys, METHOD)
     assert cli(["evaluate", "--steps", "1", "0", "--out", str(tmp_path)]) == 2
     assert "--steps must be at least 1, got 0" in _error(capsys, METHOD)
+    assert cli(["evaluate", "--models", "tutorial", "huge", "--out", str(tmp_path)]) == 2
+    assert "--models must be some of ['tutorial', " in _error(capsys, METHOD)
     monkeypatch.setattr(pretrained, "MODELS", tmp_path / "no_models")
     assert cli(["evaluate", "--out", str(tmp_path)]) == 2
     assert "tutorial.pt is missing: make it with `make model`" in _error(capsys, METHOD)

@@ -211,6 +211,13 @@ def test_trains_resumes_and_ships_without_its_training_codes(tiny, tmp_path):
     small, _ = TR.load_model(tmp_path / "shipped.pt", tiny)
     assert small.latents is None
     assert torch.equal(small.dynamics[0].weight, model.dynamics[0].weight)
+    # what the export evaluates (`model_from_state` of the shipped dict, before it is saved)
+    # is keyed in the evaluation's cache as the shipped file loaded, not as the checkpoint
+    from minimal_autoavatar.evaluate import predictor_key
+
+    exported, _ = TR.model_from_state(shipped, tiny)
+    fit = dict(iterations=2, lr=1e-2)
+    assert predictor_key(exported, fit) == predictor_key(small, fit) != predictor_key(model, fit)
 
 
 def test_the_evaluation_fits_the_codes_it_is_told_to_and_keys_the_cache_by_them(tiny):

@@ -138,7 +138,7 @@ def test_grading_a_generated_class(tmp_path, monkeypatch):
     written, nothing printed but one line per learner."""
     folder = tmp_path / "class"
     expected = bench.make_class(folder, [NOTEBOOKS[4]])
-    for name in [n for n in expected if n.startswith("wrong_")][3:]:  # three are enough here:
+    for name in [n for n in expected if n.startswith("wrong_")][1:]:  # one is enough here:
         shutil.rmtree(folder / name)  # tests/test_exercises.py rejects every mistake
         del expected[name]
     home = tmp_path / "home"  # the grader's own HOME: ~/sentinel of a kernel must not reach it

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from data_synth.dataset import Dataset
+from data_synth.dataset import Dataset, get_config, splits
 from minimal_autoavatar import pretrained as P
 from minimal_autoavatar.evaluate import Evaluation, Reference, evaluate, static_history_effect
 from minimal_autoavatar.train import CONFIGS, TrainConfig, code_version, forward_modules, read_log
@@ -60,6 +60,13 @@ def test_shipped_model_reproduces_its_recorded_check(tutorial, shipped, name):
     recorded, measured = P.check_shipped(model, part, meta)
     for k in ("scan_mm", "oracle_mm"):
         assert measured[k] == pytest.approx(recorded[k], rel=0.02, abs=0.05)
+
+
+def test_the_check_reads_the_sequences_of_its_rollouts_alone():
+    """`CHECK`'s two rollouts (every 20th frame of the interpolation split, the first two)
+    both lie in the first interpolation motion of the subject: the demo builds that one."""
+    first = splits(get_config("tutorial"))["interpolation"][0]
+    assert P.check_sequences(first.subject) == [(first.subject, first.motion)]
 
 
 def test_missing_shipped_model_says_how_to_make_it(monkeypatch, tmp_path):

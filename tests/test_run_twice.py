@@ -19,9 +19,12 @@ import torch
 import trimesh
 
 from data_synth.__main__ import main as data_cli
+from data_synth.dataset import Dataset
 from minimal_autoavatar import pretrained
 from minimal_autoavatar.cli import main as cli
 from minimal_autoavatar.course.cli import main as course_cli
+from minimal_autoavatar.evaluate import evaluate
+from minimal_autoavatar.train import load_model
 
 FIXTURE = Path(__file__).parent / "fixtures" / "exercise_fixture.ipynb"
 
@@ -151,12 +154,22 @@ def test_export_model_twice_declines_and_force_replaces_whole_files(
     monkeypatch.setattr(pretrained, "REPORT", report)
     check = dict(splits=("extrapolation",), steps=(1,), resolution=32, max_rollouts=1, every=5)
     monkeypatch.setattr(pretrained, "CHECK", check)
-    target = tmp_path / "models" / "tiny.pt"
+    target, cache = tmp_path / "models" / "tiny.pt", tmp_path / "cache"
     argv = ["export-model", str(run_dir / "checkpoint.pt"), "--out", str(target)]
-    argv += ["--data-root", str(root)]
+    argv += ["--data-root", str(root), "--cache", str(cache)]
     assert cli(argv) == 0
     first = _files(target.parent)
     assert sorted(first) == ["tiny.json", "tiny.pt", "tiny_log.csv"]
+    # the export's evaluation is in the cache: the table's evaluation of the shipped file
+    # (what make evaluate does) reads it, computes nothing, and gives the recorded rows
+    records = _files(cache)
+    assert records and not any(".tmp" in name for name in records)
+    ds = Dataset("tiny", root)
+    shipped, info = load_model(target, ds)
+    table = evaluate([shipped], ds, info["config"]["subject"], cache=cache, **report)
+    assert all(wall == 0 for wall, _ in table.seconds.values()), table.seconds
+    assert repr(table.steps) == repr(info["metadata"]["metrics"]["rows"])
+    assert _files(cache) == records
     capsys.readouterr()
     assert cli(argv) == 0
     (line,) = capsys.readouterr().out.strip().splitlines()
@@ -239,17 +252,20 @@ def test_demo_twice_writes_the_same_rollout(root, tmp_path, capsys, monkeypatch)
 
 
 def test_evaluate_twice_writes_the_same_tables(tmp_path, capsys):
-    """`python -m minimal_autoavatar evaluate` on the shipped models (one rollout per split,
-    coarse meshes): every predictor in Table 1 (a) and (b), their CSV files and the plot; a
-    second run reads every rollout from the cache and writes the same bytes."""
+    """`python -m minimal_autoavatar evaluate` on three shipped models (one of each kind of
+    prediction: heights, a mesh; one rollout per split, coarse meshes; the others cost root
+    finding or a code fit and are evaluated in tests/test_pretrained.py): every predictor in
+    Table 1 (a) and (b), their CSV files and the plot; a second run reads every rollout from
+    the cache and writes the same bytes."""
     argv = ["evaluate", "--out", str(tmp_path), "--max-rollouts", "1", "--resolution", "32"]
-    argv += ["--steps", "1", "2"]
+    argv += ["--steps", "1", "2", "--models", "tutorial", "tutorial_softsmpl", "tutorial_pose"]
     assert cli(argv) == 0
     out = capsys.readouterr().out
-    names = ("Template", "Hold", "SNARF", "SoftSMPL", "Pose", "Pose+dPose", "PoseTCN", "G-embed",
-             "L-embed", "Ours (paper inputs)", "Ours")  # fmt: skip
+    assert out.startswith("evaluating tutorial, tutorial_softsmpl, tutorial_pose, Template")
+    names = ("Template", "Hold", "SoftSMPL", "Pose", "Ours")
     for name in names:
         assert f"| {name} |" in out, name
+    assert "| SNARF |" not in out
     first = _files(tmp_path)
     tables = [n for n in sorted(first) if not n.startswith("cache/")]
     assert tables == ["dynamics.csv", "evaluation.md", "rollout_errors.png", "steps.csv",
