@@ -370,3 +370,58 @@ def test_softsmpl_targets_measures_the_error_along_the_normals(tiny_dataset):
     assert script.normal_error_mm(tiny_dataset, "B", pairs, moved(1e-3, 5e-3)) == pytest.approx(
         1, rel=1e-3
     )
+
+
+def test_table1_run_reads_each_stage_off_the_log():
+    """The experiment's timing: each model's training and export from the lines its jobs
+    print (two at a time, interleaved), the stages between them, and a log cut short refused."""
+    run = _script("table1_run")
+    log = [
+        (2.0, "setup: .venv, PyTorch (torch==2.13.0) and the package"),
+        (60.0, "building tutorial: 100%|##########| 18/18"),
+        (90.0, "OMP_NUM_THREADS=1 .venv/bin/python -m minimal_autoavatar train --config a --quiet"),
+        (92.0, "training 'a' (runs/a/log.csv shows its progress)"),
+        (93.0, "training 'b' (runs/b/log.csv shows its progress)"),
+        (700.0, "checkpoint: runs/b/checkpoint.pt (10.1 min)"),
+        (900.0, "wrote minimal_autoavatar/models/b.pt and minimal_autoavatar/models/b.json"),
+        (1292.0, "checkpoint: runs/a/checkpoint.pt (20.0 min)"),
+        (1400.0, "wrote minimal_autoavatar/models/a.pt and minimal_autoavatar/models/a.json"),
+        (1401.0, ".venv/bin/python benchmarks/evaluate.py --cache outputs/table1/cache"),
+        (1500.0, "(make table1 ended)"),
+    ]
+    t = run.timeline(log)
+    assert (t["install"], t["dataset"], t["trainings"], t["evaluate"], t["whole"]) == (
+        60.0, 32.0, 1308.0, 99.0, 1500.0
+    )  # fmt: skip
+    assert list(t["models"]) == ["a", "b"]  # the order their trainings started
+    assert t["models"]["a"] == {"train": 1200.0, "export": 108.0}
+    assert t["models"]["b"] == {"train": 607.0, "export": 200.0}
+    with pytest.raises(ValueError, match=r"exported not: \['a'\]"):
+        run.timeline([line for line in log if "models/a.pt" not in line[1]])
+    with pytest.raises(ValueError, match="evaluation started: False"):
+        run.timeline([line for line in log if "evaluate.py" not in line[1]])
+    with pytest.raises(ValueError, match="empty"):
+        run.timeline([])
+
+
+def test_table1_run_compares_weights_and_rows(tmp_path):
+    """A retrained model against the shipped one: the same tensors, a change, other tensors;
+    the rows of two tables of the same predictor, split and steps alone compared."""
+    from minimal_autoavatar.train import CHECKPOINT_FORMAT, save_checkpoint
+
+    run = _script("table1_run")
+    w = {"a": torch.arange(6.0).reshape(2, 3), "b": torch.ones(4)}
+    files = {
+        "same": {k: v.clone() for k, v in w.items()},
+        "moved": {"a": w["a"] + 0.5, "b": w["b"]},
+        "other": {"a": w["a"]},
+    }
+    for name, weights in {"shipped": w, **files}.items():
+        save_checkpoint(tmp_path / f"{name}.pt", {"model": weights, "format": CHECKPOINT_FORMAT})
+    verdict = {n: run.same_weights(tmp_path / f"{n}.pt", tmp_path / "shipped.pt") for n in files}
+    assert verdict == {"same": "yes", "moved": "no (up to 0.5)", "other": "no (other tensors)"}
+    row = lambda p, k, mm: {"predictor": p, "split": "interpolation", "k": k, "scan_mm": mm}  # noqa: E731
+    mine = [row("Ours", 1, 5.0), row("Ours", 2, 6.0), row("Pose", 1, 9.0)]
+    shipped = [row("Ours", 1, 5.25), row("Ours", 2, 5.0), row("Hold", 1, 1.0)]
+    assert run.largest_difference(mine, shipped) == 1.0
+    assert np.isnan(run.largest_difference(mine[2:], shipped))
