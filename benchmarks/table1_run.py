@@ -32,8 +32,9 @@ from results import RESULTS, ROOT, cpu_seconds, write  # noqa: E402
 
 MODELS = "minimal_autoavatar/models"
 TRAINING = re.compile(r"^training '(?P<name>\w+)'")
-TRAINED = re.compile(r"^checkpoint: runs/(?P<name>\w+)/checkpoint\.pt \([\d.]+ min\)$")
-EXPORTED = re.compile(rf"^wrote {MODELS}/(?P<name>\w+)\.pt ")
+# the paths as the commands print them: the run's relative, the shipped model's absolute
+TRAINED = re.compile(r"^checkpoint: (?:\S*/)?runs/(?P<name>\w+)/checkpoint\.pt \([\d.]+ min\)$")
+EXPORTED = re.compile(rf"^wrote (?:\S*/)?{MODELS}/(?P<name>\w+)\.pt and ")
 EVALUATE = re.compile(r"python benchmarks/evaluate\.py")
 
 
@@ -93,7 +94,7 @@ def run_table1(folder: Path, torch: str, jobs: int) -> tuple[list[tuple[float, s
     lines = []
     for line in proc.stdout:
         lines.append((time.perf_counter() - t0, line.rstrip("\n").split("\r")[-1]))
-        print(f"{lines[-1][0] / 60:6.1f} min  {lines[-1][1]}", flush=True)
+        print(f"{lines[-1][0]:8.1f} s  {lines[-1][1]}", flush=True)  # the log, to re-read
     if proc.wait() != 0:
         raise SystemExit("make table1 failed:\n" + "\n".join(line for _, line in lines[-30:]))
     lines.append((time.perf_counter() - t0, "(make table1 ended)"))

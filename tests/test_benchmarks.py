@@ -383,7 +383,7 @@ def test_table1_run_reads_each_stage_off_the_log():
         (92.0, "training 'a' (runs/a/log.csv shows its progress)"),
         (93.0, "training 'b' (runs/b/log.csv shows its progress)"),
         (700.0, "checkpoint: runs/b/checkpoint.pt (10.1 min)"),
-        (900.0, "wrote minimal_autoavatar/models/b.pt and minimal_autoavatar/models/b.json"),
+        (900.0, "wrote /c/minimal_autoavatar/models/b.pt and /c/minimal_autoavatar/models/b.json"),
         (1292.0, "checkpoint: runs/a/checkpoint.pt (20.0 min)"),
         (1400.0, "wrote minimal_autoavatar/models/a.pt and minimal_autoavatar/models/a.json"),
         (1401.0, ".venv/bin/python benchmarks/evaluate.py --cache outputs/table1/cache"),
