@@ -11,6 +11,7 @@ and (b) as that run computed them, with their largest difference from the shippe
 (benchmarks/results/evaluate.json). It takes about as long as the command: hours.
 
     python benchmarks/table1_run.py [--torch SPEC] [--jobs N] [--keep DIR]
+    python benchmarks/table1_run.py --keep DIR --reread   # the report again, from DIR's run
 """
 
 from __future__ import annotations
@@ -31,11 +32,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from results import RESULTS, ROOT, cpu_seconds, write  # noqa: E402
 
 MODELS = "minimal_autoavatar/models"
-TRAINING = re.compile(r"^training '(?P<name>\w+)'")
-# the paths as the commands print them: the run's relative, the shipped model's absolute
-TRAINED = re.compile(r"^checkpoint: (?:\S*/)?runs/(?P<name>\w+)/checkpoint\.pt \([\d.]+ min\)$")
-EXPORTED = re.compile(rf"^wrote (?:\S*/)?{MODELS}/(?P<name>\w+)\.pt and ")
+# searched anywhere in a line, since two jobs print into one pipe: another job's progress bar
+# (\r, no newline) can share a line with a job's line; the paths as the commands print them
+TRAINING = re.compile(r"training '(?P<name>\w+)' \(")
+TRAINED = re.compile(r"checkpoint: (?:\S*/)?runs/(?P<name>\w+)/checkpoint\.pt \([\d.]+ min\)")
+EXPORTED = re.compile(rf"wrote (?:\S*/)?{MODELS}/(?P<name>\w+)\.pt and ")
 EVALUATE = re.compile(r"python benchmarks/evaluate\.py")
+SAVED = "table1_run.json"  # the timed log and the CPU seconds of a run, in its folder
 
 
 def timeline(lines: list[tuple[float, str]]) -> dict:
@@ -50,13 +53,13 @@ def timeline(lines: list[tuple[float, str]]) -> dict:
     starts, trained, exported = {}, {}, {}
     evaluate = None
     for t, line in lines:
-        if m := TRAINING.match(line):
+        for m in TRAINING.finditer(line):
             starts.setdefault(m["name"], t)
-        elif m := TRAINED.match(line):
+        for m in TRAINED.finditer(line):
             trained[m["name"]] = t
-        elif m := EXPORTED.match(line):
+        for m in EXPORTED.finditer(line):
             exported[m["name"]] = t
-        elif EVALUATE.search(line) and evaluate is None:
+        if EVALUATE.search(line) and evaluate is None:
             evaluate = t
     missing = [n for n in starts if n not in trained or n not in exported]
     if not starts or missing or evaluate is None:
@@ -93,8 +96,8 @@ def run_table1(folder: Path, torch: str, jobs: int) -> tuple[list[tuple[float, s
     )  # fmt: skip
     lines = []
     for line in proc.stdout:
-        lines.append((time.perf_counter() - t0, line.rstrip("\n").split("\r")[-1]))
-        print(f"{lines[-1][0]:8.1f} s  {lines[-1][1]}", flush=True)  # the log, to re-read
+        lines.append((time.perf_counter() - t0, line.rstrip("\n")))  # whole, \r and all
+        print(f"{lines[-1][0] / 60:6.1f} min  {lines[-1][1].split(chr(13))[-1]}", flush=True)
     if proc.wait() != 0:
         raise SystemExit("make table1 failed:\n" + "\n".join(line for _, line in lines[-30:]))
     lines.append((time.perf_counter() - t0, "(make table1 ended)"))
@@ -179,19 +182,30 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--jobs", type=int, default=2, help="make's JOBS (default 2)")
     parser.add_argument("--keep", type=Path, help="clone here and keep it (default: scratch)")
+    parser.add_argument(
+        "--reread", action="store_true",
+        help=f"write the report again from the run kept in --keep DIR (DIR/{SAVED}), not running",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error(f"--jobs must be at least 1, not {args.jobs}")
+    if args.reread and not (args.keep and (args.keep / SAVED).exists()):
+        parser.error(f"--reread needs --keep DIR, the folder of a kept run (with DIR/{SAVED})")
     scratch = None if args.keep else Path(tempfile.mkdtemp())
     folder = args.keep or scratch / "clone"
     try:
-        lines, cpu = run_table1(folder, args.torch, args.jobs)
-        log = timeline(lines)
-        text = report(log, folder, args.torch, args.jobs)
+        if args.reread:
+            saved = json.loads((folder / SAVED).read_text())
+        else:
+            lines, cpu = run_table1(folder, args.torch, args.jobs)
+            saved = {"torch": args.torch, "jobs": args.jobs, "cpu": cpu, "lines": lines}
+            (folder / SAVED).write_text(json.dumps(saved))  # read before it can fail below
+        log = timeline([(t, line) for t, line in saved["lines"]])
+        text = report(log, folder, saved["torch"], saved["jobs"])
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
-    write("table1_run", text, "python benchmarks/table1_run.py", log["whole"], cpu)
+    write("table1_run", text, "python benchmarks/table1_run.py", log["whole"], saved["cpu"])
     return 0
 
 

@@ -374,7 +374,8 @@ def test_softsmpl_targets_measures_the_error_along_the_normals(tiny_dataset):
 
 def test_table1_run_reads_each_stage_off_the_log():
     """The experiment's timing: each model's training and export from the lines its jobs
-    print (two at a time, interleaved), the stages between them, and a log cut short refused."""
+    print (two at a time, interleaved, another job's progress bar sharing a line), the stages
+    between them, and a log cut short refused."""
     run = _script("table1_run")
     log = [
         (2.0, "setup: .venv, PyTorch (torch==2.13.0) and the package"),
@@ -382,9 +383,12 @@ def test_table1_run_reads_each_stage_off_the_log():
         (90.0, "OMP_NUM_THREADS=1 .venv/bin/python -m minimal_autoavatar train --config a --quiet"),
         (92.0, "training 'a' (runs/a/log.csv shows its progress)"),
         (93.0, "training 'b' (runs/b/log.csv shows its progress)"),
-        (700.0, "checkpoint: runs/b/checkpoint.pt (10.1 min)"),
+        (
+            700.0,
+            "\rrollouts:   0%|   | 0/1 [00:00<?, ?it/s]checkpoint: runs/b/checkpoint.pt (10.1 min)",
+        ),
         (900.0, "wrote /c/minimal_autoavatar/models/b.pt and /c/minimal_autoavatar/models/b.json"),
-        (1292.0, "checkpoint: runs/a/checkpoint.pt (20.0 min)"),
+        (1292.0, "checkpoint: runs/a/checkpoint.pt (20.0 min)\rrollouts:  11%|#  | 1/9"),
         (1400.0, "wrote minimal_autoavatar/models/a.pt and minimal_autoavatar/models/a.json"),
         (1401.0, ".venv/bin/python benchmarks/evaluate.py --cache outputs/table1/cache"),
         (1500.0, "(make table1 ended)"),
@@ -425,3 +429,43 @@ def test_table1_run_compares_weights_and_rows(tmp_path):
     shipped = [row("Ours", 1, 5.25), row("Ours", 2, 5.0), row("Hold", 1, 1.0)]
     assert run.largest_difference(mine, shipped) == 1.0
     assert np.isnan(run.largest_difference(mine[2:], shipped))
+
+
+def test_table1_run_reports_a_kept_run_again(tmp_path, monkeypatch):
+    """--reread: the report of a kept run from its saved log, its clone's tables and models
+    (here the shipped ones: the same weights, no difference), without running; refused
+    without a kept run."""
+    import json
+    import shutil
+
+    run = _script("table1_run")
+    name = "tutorial_softsmpl"
+    (tmp_path / run.MODELS).mkdir(parents=True)
+    shutil.copy(ROOT / run.MODELS / f"{name}.pt", tmp_path / run.MODELS)
+    shutil.copytree(ROOT / "benchmarks" / "results", tmp_path / "benchmarks" / "results")
+    lines = [
+        (1.0, "setup: .venv, PyTorch (torch==2.13.0) and the package"),
+        (30.0, "building tutorial:   0%|"),
+        (90.0, f"training '{name}' (runs/{name}/log.csv shows its progress)"),
+        (690.0, f"checkpoint: runs/{name}/checkpoint.pt (10.0 min)"),
+        (1050.0, f"wrote /x/{run.MODELS}/{name}.pt and /x/{run.MODELS}/{name}.json"),
+        (1051.0, ".venv/bin/python benchmarks/evaluate.py --cache outputs/table1/cache"),
+        (1200.0, "(make table1 ended)"),
+    ]
+    saved = {"torch": "torch==2.13.0", "jobs": 2, "cpu": 2300.0, "lines": lines}
+    (tmp_path / run.SAVED).write_text(json.dumps(saved))
+    written = {}
+    monkeypatch.setattr(run, "write", lambda *a: written.setdefault("args", a))
+    assert run.main(["--keep", str(tmp_path), "--reread"]) == 0
+    name_, text, command, wall, cpu = written["args"]
+    assert (name_, command, wall, cpu) == (
+        "table1_run",
+        "python benchmarks/table1_run.py",
+        1200.0,
+        2300.0,
+    )
+    assert f"| `{name}` | 10.0 | 6.0 | yes |" in text
+    assert "**the whole `make table1`** | **20.0**" in text
+    assert "largest difference from the shipped table: 0.000 mm" in text
+    with pytest.raises(SystemExit):
+        run.main(["--keep", str(tmp_path / "nothing"), "--reread"])
