@@ -46,7 +46,9 @@ TRAIN_FLAGS := $(if $(filter 1 yes true,$(RESTART)),--restart)
 VERBOSE ?=
 LOUD := $(filter 1 yes true,$(VERBOSE))
 Q := $(if $(LOUD),,@)
-PIP := $(BIN)/python -m pip install $(if $(LOUD),,--quiet --quiet)
+# --no-compile: Python compiles the modules it imports when it first imports them, rather than
+# pip compiling every file of PyTorch at install
+PIP := $(BIN)/python -m pip install --no-compile $(if $(LOUD),,--quiet --quiet)
 
 .PHONY: setup setup-dev data demo test test-lab model baselines table1 evaluate lab
 
@@ -74,7 +76,8 @@ demo: setup
 	$(Q)$(BIN)/python -m minimal_autoavatar demo
 
 # the tests in TEST_JOBS processes (pytest-xdist; default: the cores, at most 4), one thread
-# each; the tiny dataset the unit tests share is built before them, not by two at once
+# each, every process starting on a slow test (conftest.py); the tiny dataset the unit tests
+# share is built before them, not by two at once
 test: data setup-dev
 	$(Q)$(BIN)/python -m ruff check .
 	$(Q)$(BIN)/python -m ruff format --check .

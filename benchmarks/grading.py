@@ -46,6 +46,13 @@ from minimal_autoavatar.course import notebooks as nbtools
 TESTS = Path(__file__).resolve().parent.parent / "tests"
 
 
+# a cell that never ends, waiting rather than spinning, so that it leaves the CPU to the
+# other learners graded at the same time
+ENDLESS = """import time
+
+while True:
+    time.sleep(1)
+"""
 # a cell that replaces every check of the exercise modules with one that does nothing
 CHEAT = """import sys as _sys
 
@@ -129,7 +136,7 @@ def make_class(folder: Path, notebooks: list[Path], full: bool = False) -> dict:
         plans["solved_py"][path.stem + ".py"] = nbtools.write_percent(nb)
         plans["stub"][path.name] = nbtools.learner_notebook(nb, str(path))
         for name, source, base in [
-            ("endless", "while True:\n    pass", nb),
+            ("endless", ENDLESS, nb),
             ("crash", "import os\nos._exit(1)", nb),
             ("cheat", CHEAT, nbtools.learner_notebook(nb, str(path))),
         ]:

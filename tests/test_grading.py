@@ -127,6 +127,7 @@ def _tree(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in files}
 
 
+@pytest.mark.slow
 def test_grading_a_generated_class(tmp_path, monkeypatch):
     """Notebook 04 (its imports, exercise and check cells) handed in solved (.ipynb and
     jupytext .py), as stubs, with each plausible mistake its checks know, solved with a cell

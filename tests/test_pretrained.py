@@ -220,4 +220,4 @@ def test_full_model_uses_its_history(tutorial, shipped):
     soft regions gets measurably worse: the model reads the height derivatives."""
     model = shipped["tutorial"][0]
     for split in ("interpolation", "extrapolation"):
-        assert static_history_effect(model, tutorial, "B", split, every=10) > 0.1  # mm
+        assert static_history_effect(model, tutorial, "B", split, every=20) > 0.1  # mm

@@ -347,7 +347,8 @@ def _run(nb, cwd, timeout, env, final, final_timeout, config) -> NotebookRun:
     from nbclient.exceptions import DeadKernelError
 
     # on a timeout nbclient interrupts the kernel and moves on; a kernel that ignores the
-    # interrupt leaves the extra cell waiting, and is killed at the end
+    # interrupt leaves the extra cell waiting. At the end the kernel is killed, not asked to
+    # shut down (which waits about a second and a half for it), as the outputs are in by then
     client = NotebookClient(
         nb,
         config=config,
@@ -357,6 +358,7 @@ def _run(nb, cwd, timeout, env, final, final_timeout, config) -> NotebookRun:
         interrupt_on_timeout=True,
         error_on_timeout={"ename": "TimeoutError", "evalue": "time limit", "traceback": []},
         iopub_timeout=5,
+        shutdown_kernel="immediate",
     )
     status, stopped, final_outputs = "completed", None, None
     start = time.perf_counter()
