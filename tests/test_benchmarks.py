@@ -469,3 +469,23 @@ def test_table1_run_reports_a_kept_run_again(tmp_path, monkeypatch):
     assert "largest difference from the shipped table: 0.000 mm" in text
     with pytest.raises(SystemExit):
         run.main(["--keep", str(tmp_path / "nothing"), "--reread"])
+
+
+def test_torch_builds_times_each_interpreter_and_refuses_a_missing_one(monkeypatch):
+    """benchmarks/torch_builds.py with this interpreter twice (as two builds): a row per case,
+    a time per build and a ratio near 1 (the same build); a missing interpreter refused by
+    name."""
+    builds = _script("torch_builds")
+    written = {}
+    monkeypatch.setattr(builds.results, "write", lambda *a: written.setdefault("args", a))
+    argv = ["--python", sys.executable, sys.executable, "--rounds", "1", "--repeats", "1"]
+    assert builds.main(argv) == 0
+    name, table, command = written["args"][:3]
+    assert name == "torch_builds" and command.endswith("--rounds 1 --repeats 1")
+    rows = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line]
+    assert rows[0].startswith("| case | torch ") and len(rows) == 1 + 6, rows
+    for row in rows[1:]:
+        first, second, ratio = (float(c) for c in row.strip("| ").split(" | ")[1:])
+        assert first > 0 and second > 0 and 0.2 < ratio < 5, row
+    with pytest.raises(SystemExit):
+        builds.main(["--python", "/no/such/python"])
