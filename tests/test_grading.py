@@ -148,8 +148,9 @@ def test_grading_a_generated_class(tmp_path, monkeypatch):
     monkeypatch.setenv("HOME", str(home))
     before = _tree(folder)
     lines = []
+    limit = 25  # seconds a notebook may run
     reports = grading.grade(
-        [folder], tmp_path / "grades", timeout=25, progress=lines.append, jobs=2
+        [folder], tmp_path / "grades", timeout=limit, progress=lines.append, jobs=2
     )
 
     counts = bench.judged_as_expected(reports, expected)
@@ -171,7 +172,10 @@ def test_grading_a_generated_class(tmp_path, monkeypatch):
     for name in expected:
         if name.startswith("wrong_"):
             assert all("wrong answer on the case" in r.message for r in by[name].results), name
-    assert by["endless"].seconds < 60 and by["invalid"].seconds < 5
+    # the endless notebook costs one time limit more than the solved one (its top-to-bottom
+    # run), not two (a judged exercise waiting too), however loaded the machine is
+    assert by["endless"].seconds - by["solved"].seconds < 2 * limit
+    assert by["invalid"].seconds < 5
 
     with (tmp_path / "grades" / "class.csv").open() as f:
         rows = list(csv.DictReader(f))
