@@ -158,11 +158,13 @@ def error_per_frame(
     """A small PNG of each predictor's error against the frame: ``errors`` {name: (N,)
     values} over ``frames`` (N,); returns the path."""
     from matplotlib.figure import Figure  # no pyplot: the notebook's backend is left alone
+    from matplotlib.ticker import MaxNLocator
 
     fig = Figure(figsize=(6.4, 3.2), dpi=100)
     ax = fig.subplots()
     for name, values in errors.items():
         ax.plot(list(frames), list(values), marker="o", markersize=3, label=name)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # frames: no 20.2 for a few of them
     ax.set_xlabel("frame")
     ax.set_ylabel(ylabel)
     ax.set_ylim(bottom=0)
