@@ -20,10 +20,12 @@ def pytest_collection_modifyitems(config, items):
     train and evaluate, first), each share starting with its slow tests: they all run early,
     and the short ones fill in behind them, so no process ends on a long test."""
     workers = getattr(config, "workerinput", {}).get("workercount", 1)
-    slow = [item for item in items if item.get_closest_marker("slow")][::-1]
+    slow, rest = [], []
+    for item in items:
+        (slow if item.get_closest_marker("slow") else rest).append(item)
+    slow.reverse()
     if workers < 2 or not slow:
         return
-    rest = [item for item in items if not item.get_closest_marker("slow")]
     order, left = [], len(items)
     for w in range(workers):
         share = left // (workers - w)  # as worksteal splits the list it is given

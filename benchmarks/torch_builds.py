@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     base = args.python[0]
     head = "| case | " + " | ".join(f"torch {b} (ms)" for b in builds)
     head += "".join(f" | {b} / {builds[0]}" for b in builds[1:]) + " |"
-    lines = [head, "| --- " * (1 + 2 * len(builds) - 1) + "|"]
+    lines = [head, "| --- " * (2 * len(builds)) + "|"]  # the case, times, ratios
     for k in cases:
         row = f"| {k} | " + " | ".join(f"{med[p][k]:.2f}" for p in args.python)
         row += "".join(f" | {med[p][k] / med[base][k]:.1f}" for p in args.python[1:]) + " |"
