@@ -32,10 +32,11 @@ TORCH ?= torch>=2.2
 RESTART ?=
 JOBS ?= 2
 TEST_JOBS ?= auto
-# every shipped model (pretrained.SHIPPED_NAMES), the longest to train first, so that JOBS=2
-# trainings at a time finish together
-SHIPPED := tutorial_lembed tutorial_gembed tutorial_posetcn tutorial_snarf tutorial_paper_inputs \
-	tutorial tutorial_pose_dpose tutorial_pose tutorial_softsmpl
+TEST_KERNELS ?= $(if $(shell grep -qs avx512f /proc/cpuinfo && echo yes),avx2)
+# every shipped model (pretrained.SHIPPED_NAMES), the longest to train and export first (the
+# minutes of benchmarks/results/table1_run.md), so that JOBS=2 at a time finish together
+SHIPPED := tutorial_snarf tutorial tutorial_posetcn tutorial_gembed tutorial_lembed \
+	tutorial_pose_dpose tutorial_pose tutorial_paper_inputs tutorial_softsmpl
 MODELS := minimal_autoavatar/models
 # the experiment's evaluation cache: an export evaluates its model into it, make evaluate
 # reads those records instead of evaluating the model again
@@ -77,13 +78,17 @@ demo: setup
 
 # the tests in TEST_JOBS processes (pytest-xdist; default: the cores, at most 4), one thread
 # each, every process starting on a slow test (conftest.py); the tiny dataset the unit tests
-# share is built before them, not by two at once
+# share is built before them, not by two at once. On a CPU with AVX-512 they run PyTorch's
+# AVX2 kernels (TEST_KERNELS, PyTorch's ATEN_CPU_CAPABILITY; empty: PyTorch's own choice):
+# the AVX-512 log1p of PyPI's CUDA build, inside the decoder's Softplus, is several times
+# slower (benchmarks/results/torch_builds.md)
 test: data setup-dev
 	$(Q)$(BIN)/python -m ruff check .
 	$(Q)$(BIN)/python -m ruff format --check .
 	$(Q)$(BIN)/python -m data_synth build --preset tiny --if-needed
 	$(Q)$(BIN)/python -m minimal_autoavatar heights --preset tiny
-	$(Q)AUTOAVATAR_FAST=1 OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n $(TEST_JOBS) \
+	$(Q)AUTOAVATAR_FAST=1 OMP_NUM_THREADS=1 $(if $(TEST_KERNELS),ATEN_CPU_CAPABILITY=$(TEST_KERNELS)) \
+		$(BIN)/python -m pytest -n $(TEST_JOBS) \
 		--maxprocesses 4 --dist worksteal tests
 
 model: data

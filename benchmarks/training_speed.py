@@ -2,8 +2,10 @@
 
 Training: ``--iterations`` iterations of each stage of the config (default ``tutorial``),
 from its initial weights on its dataset, exactly as `train.train` runs them (one frame,
-fresh points, Adam); the first ``--warmup`` iterations of each stage are not timed. Prints
-the median seconds per iteration and iterations per second.
+fresh points, its Adam: `train.make_optimizer`); the first ``--warmup`` iterations of each
+stage are not timed. Prints the median seconds per iteration and iterations per second. For
+G-embed and L-embed each stage is timed twice in the same run, its codes' Adam fused (as
+training runs it) and plain, and the ratio printed.
 
 Meshing: the SDF the shipped tutorial model predicts for one frame, meshed at
 ``--resolution`` (default 128) cells along the body's longest side, once coarse-to-fine
@@ -30,9 +32,17 @@ from scipy.spatial import cKDTree
 
 from data_synth.dataset import Dataset
 from minimal_autoavatar import meshing
+from minimal_autoavatar.embeddings import EmbeddingConfig
 from minimal_autoavatar.pretrained import load_tutorial_model
 from minimal_autoavatar.targets import scan_heights
-from minimal_autoavatar.train import Frames, build_model, get_config, training_step
+from minimal_autoavatar.train import (
+    Frames,
+    begin_stage,
+    build_model,
+    get_config,
+    make_optimizer,
+    training_step,
+)
 
 
 def _steal() -> tuple[int, int] | None:
@@ -44,17 +54,21 @@ def _steal() -> tuple[int, int] | None:
     return fields[7], sum(fields)
 
 
-def training(config_name: str, iterations: int, warmup: int) -> dict[int, list[float]]:
+def training(
+    config_name: str, iterations: int, warmup: int, fuse_codes: bool = True
+) -> dict[int, list[float]]:
     config = get_config(config_name)
     dataset = Dataset(config.dataset)
     torch.manual_seed(config.seed)
     model = build_model(config.model, dataset.template(config.subject))
     frames = Frames(dataset, config.subject, model.history)
+    opt = make_optimizer(model, config, fuse_codes=fuse_codes)
     g = torch.Generator().manual_seed(config.seed)
     times = {}
     for i, stage in enumerate(config.stages):
-        opt = torch.optim.Adam(model.parameters(), lr=stage.lr)
-        pairs = frames.pairs(stage.rollout)
+        begin_stage(model, opt, stage)
+        coding = isinstance(config.model, EmbeddingConfig) and "latent" not in stage.losses
+        pairs = frames.pairs(stage.rollout, 0 if coding else None)
         ts = []
         for it in range(warmup + iterations):
             motion, u = pairs[int(torch.randint(len(pairs), (1,), generator=g))]
@@ -110,11 +124,20 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     s0 = _steal()
     t0 = time.perf_counter()
-    times = training(args.config, args.iterations, args.warmup)
-    for stage, ts in times.items():
-        med = statistics.median(ts)
-        print(f"stage {stage}: {med:.3f} s/iteration median of {len(ts)} "
-              f"({1 / med:.2f} it/s; min {min(ts):.3f}, max {max(ts):.3f})")  # fmt: skip
+    coded = isinstance(get_config(args.config).model, EmbeddingConfig)
+    runs = {}
+    for label, fuse in (("codes' Adam fused", True), ("codes' Adam plain", False))[: 1 + coded]:
+        runs[label] = training(args.config, args.iterations, args.warmup, fuse_codes=fuse)
+        for stage, ts in runs[label].items():
+            med = statistics.median(ts)
+            print(f"{label + ', ' if coded else ''}stage {stage}: {med:.3f} s/iteration "
+                  f"median of {len(ts)} ({1 / med:.2f} it/s; min {min(ts):.3f}, "
+                  f"max {max(ts):.3f})")  # fmt: skip
+    if coded:
+        fused, plain = runs.values()
+        for stage in fused:
+            ratio = statistics.median(plain[stage]) / statistics.median(fused[stage])
+            print(f"stage {stage}: plain / fused {ratio:.2f} x the time")
     if not args.skip_meshing:
         m = meshing_speed(args.resolution, args.repeats)
         for name in ("coarse-to-fine", "dense"):

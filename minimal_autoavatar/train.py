@@ -124,6 +124,8 @@ __all__ = [
     "LOSSES",
     "PARTS",
     "training_step",
+    "make_optimizer",
+    "begin_stage",
     "train",
     "save_checkpoint",
     "load_checkpoint",
@@ -262,8 +264,9 @@ HISTORY_NOISE = 0.0015
 # (benchmarks/results/history_length.md)
 HEIGHTS_HISTORY = 12
 # G-embed's and L-embed's stages: the codes with the shape decoder (the prior heights, then
-# both heights losses), then the dynamics alone, which are cheap
-EMBED_ITERATIONS = (3000, 1000, 6000)
+# both heights losses) for as many iterations as the pose-only recipe's first two stages,
+# then the dynamics alone, which are cheap
+EMBED_ITERATIONS = (1500, 500, 6000)
 SNARF_ITERATIONS = (750, 200)
 # SoftSMPL's stages: a step costs about 20 ms, so that these take about half the full model's
 # time (its loss has flattened by then)
@@ -888,7 +891,33 @@ def _checkpoint_state(config, dataset, model, optimizer, generator, stage, itera
     }
 
 
-def _begin_stage(model: AutoAvatar, optimizer, stage: StageConfig) -> None:
+def make_optimizer(
+    model: AutoAvatar, config: TrainConfig, device: str = "cpu", fuse_codes: bool = True
+) -> torch.optim.Adam:
+    """The run's Adam over the model's weights, at the first stage's learning rate; for
+    G-embed and L-embed also over the training frames' codes (made here, `init_latents`),
+    at ``latent_lr_scale`` times the stage's rate.
+
+    One frame's code has a gradient at a step, yet Adam updates all of them (L-embed: 840
+    frames of 16 x 64 x 64, 55 M numbers): fused Adam (``fuse_codes``, where PyTorch has it:
+    >= 2.4 on a CPU or CUDA) makes one pass over them, the same arithmetic to rounding, which
+    halves L-embed's auto-decoding step on a CPU (benchmarks/training_speed.py)."""
+    groups = [{"params": list(model.parameters())}]
+    if isinstance(model, EmbeddingAvatar):
+        model.init_latents(config.seed)
+        fused = (
+            fuse_codes
+            and torch.device(device).type in ("cpu", "cuda")
+            and torch.__version__ >= "2.4"
+        )
+        groups.append(
+            {"params": [model.latents], "lr_scale": config.model.latent_lr_scale}
+            | ({"fused": True} if fused else {})
+        )
+    return torch.optim.Adam(groups, lr=config.stages[0].lr)
+
+
+def begin_stage(model: AutoAvatar, optimizer, stage: StageConfig) -> None:
     """The stage's learning rate, and its frozen parts out of the gradient (a part without
     a gradient is left as it is by Adam)."""
     for group in optimizer.param_groups:
@@ -939,12 +968,7 @@ def train(
     generator = _seed_everything(config.seed)
     model = build_model(config.model, dataset.template(config.subject)).to(torch.device(device))
     frames = Frames(dataset, config.subject, model.history)
-    groups = [{"params": list(model.parameters())}]
-    if isinstance(model, EmbeddingAvatar):  # the training frames' codes, at their own rate
-        model.init_latents(config.seed)
-        c = config.model
-        groups.append({"params": [model.latents], "lr_scale": c.latent_lr_scale})
-    optimizer = torch.optim.Adam(groups, lr=config.stages[0].lr)
+    optimizer = make_optimizer(model, config, device)
     state = None if restart else _resumable(ckpt_path, config, dataset, torch.device(device))
     stage_index, done, elapsed = 0, 0, 0.0
     if state is not None:
@@ -979,7 +1003,7 @@ def train(
             # auto-decoding (G-embed, L-embed) trains every frame of the clips on its own code
             coding = isinstance(model, EmbeddingAvatar) and "latent" not in stage.losses
             pairs = frames.pairs(stage.rollout, 0 if coding else None)
-            _begin_stage(model, optimizer, stage)
+            begin_stage(model, optimizer, stage)
             bar = tqdm(
                 total=stage.iterations,
                 initial=done,

@@ -472,20 +472,22 @@ def test_table1_run_reports_a_kept_run_again(tmp_path, monkeypatch):
 
 
 def test_torch_builds_times_each_interpreter_and_refuses_a_missing_one(monkeypatch):
-    """benchmarks/torch_builds.py with this interpreter twice (as two builds): a row per case,
-    a time per build and a ratio near 1 (the same build); a missing interpreter refused by
-    name."""
+    """benchmarks/torch_builds.py with this interpreter twice (as two builds), each also with
+    its kernels named (ATEN_CPU_CAPABILITY=default): a row per case, a time per run and a
+    ratio near 1 for the same build; a missing interpreter refused by name."""
     builds = _script("torch_builds")
     written = {}
     monkeypatch.setattr(builds.results, "write", lambda *a: written.setdefault("args", a))
-    argv = ["--python", sys.executable, sys.executable, "--rounds", "1", "--repeats", "1"]
-    assert builds.main(argv) == 0
+    argv = ["--python", sys.executable, sys.executable, "--kernels", "default"]
+    assert builds.main([*argv, "--rounds", "1", "--repeats", "1"]) == 0
     name, table, command = written["args"][:3]
-    assert name == "torch_builds" and command.endswith("--rounds 1 --repeats 1")
+    assert name == "torch_builds" and command.endswith("--kernels default --rounds 1 --repeats 1")
     rows = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line]
     assert rows[0].startswith("| case | torch ") and len(rows) == 1 + 6, rows
+    assert rows[0].count(", DEFAULT (ms)") == 2, rows[0]  # the kernels each run used
     for row in rows[1:]:
-        first, second, ratio = (float(c) for c in row.strip("| ").split(" | ")[1:])
-        assert first > 0 and second > 0 and 0.2 < ratio < 5, row
+        values = [float(c) for c in row.strip("| ").split(" | ")[1:]]
+        assert len(values) == 4 + 3 and all(v > 0 for v in values[:4]), row
+        assert 0.2 < values[5] < 5, row  # the same build and kernels as the first column
     with pytest.raises(SystemExit):
         builds.main(["--python", "/no/such/python"])

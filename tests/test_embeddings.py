@@ -125,6 +125,37 @@ def test_the_dynamics_train_on_frozen_codes_and_auto_decoding_on_its_own(tiny, k
     assert all(p.grad is None for p in model.dynamics.parameters())
 
 
+def test_the_codes_adam_is_fused_and_does_the_plain_arithmetic(tiny):
+    """`train.make_optimizer`: the codes in a group of their own at latent_lr_scale times the
+    stage's rate, fused where PyTorch has it on a CPU (>= 2.4), and the fused updates are
+    plain Adam's to rounding: the codes touched by three steps move by far more than the two
+    differ, the codes no step touched not at all."""
+    seq, scan_h = tiny.sequence("B", "jumping_jacks"), tiny_heights(tiny)
+    cfg = dataclasses.replace(TR.get_config("tiny"), model=_config(tiny, "local"))
+    stage = TR.StageConfig(3, 1e-3, cfg.stages[0].sampling, losses=("prior", "sdf"))
+    rows = [EM.frame_index(cfg.model, "jumping_jacks", u) for u in (6, 7)]
+    codes = {}
+    for fuse in (True, False):
+        model = _model(tiny, "local")
+        opt = TR.make_optimizer(model, cfg, fuse_codes=fuse)
+        start = model.latents.detach().clone()
+        TR.begin_stage(model, opt, stage)
+        group = opt.param_groups[1]
+        assert group["params"] == [model.latents]
+        assert group["lr"] == pytest.approx(1e-3 * cfg.model.latent_lr_scale)
+        assert bool(group.get("fused")) == (fuse and torch.__version__ >= "2.4")
+        for u in (6, 7, 6):
+            terms = TR.training_step(model, seq, scan_h, u, stage, torch.Generator().manual_seed(u))
+            opt.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            opt.step()
+        codes[fuse] = model.latents.detach().clone()
+        moved = (codes[fuse] - start).flatten(1).abs().amax(1)
+        assert (moved[rows] > 1e-3).all()
+        assert moved.sum() == moved[rows].sum()  # every other frame's code as it was
+    assert (codes[True] - codes[False]).abs().max() < 1e-6
+
+
 def tiny_heights(tiny):
     from minimal_autoavatar.targets import scan_heights
 
