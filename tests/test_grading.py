@@ -76,6 +76,22 @@ def test_percent_format_round_trip_and_jupytext_header():
         nbtools.read_percent("x = 1\n")
 
 
+def test_a_py_hand_in_is_graded_as_its_notebook(tmp_path):
+    """A learner's jupytext .py of notebook 04 reads as the notebook (`read_notebook`): the
+    same cells, found as notebook 04 by its name or its markers, the same exercise cells for
+    the grader to judge."""
+    nb = nbformat.read(NOTEBOOKS[4], as_version=4)
+    path = tmp_path / "mine.py"
+    path.write_text(nbtools.write_percent(nb))
+    back = nbtools.read_notebook(path)
+    assert [(c.cell_type, c.source) for c in back.cells] == [
+        (c.cell_type, c.source) for c in nb.cells
+    ]
+    assert grading.notebook_number(path, back, grading.assigned_exercises()) == "04"
+    for ex in ("4.1", "4.2"):
+        assert grading.exercise_cell(back, ex) == grading.exercise_cell(nb, ex) is not None
+
+
 def test_unreadable_files_are_named(tmp_path):
     bad = tmp_path / "01_x.ipynb"
     bad.write_text('{"cells": [')
@@ -129,8 +145,8 @@ def _tree(folder: Path) -> dict[str, bytes]:
 
 @pytest.mark.slow
 def test_grading_a_generated_class(tmp_path, monkeypatch):
-    """Notebook 04 (its imports, exercise and check cells) handed in solved (.ipynb and
-    jupytext .py), as stubs, with each plausible mistake its checks know, solved with a cell
+    """Notebook 04 (its imports, exercise and check cells) handed in solved, as stubs, with
+    one plausible mistake of those its checks know, solved with a cell
     that loops forever or kills its kernel, not JSON, deleting files beside and above its
     folder, and with the checks patched outside the exercise cells, inside them, and by the
     learner's function when the check calls it; two learners
@@ -139,8 +155,10 @@ def test_grading_a_generated_class(tmp_path, monkeypatch):
     written, nothing printed but one line per learner."""
     folder = tmp_path / "class"
     expected = bench.make_class(folder, [NOTEBOOKS[4]])
-    for name in [n for n in expected if n.startswith("wrong_")][1:]:  # one is enough here:
-        shutil.rmtree(folder / name)  # tests/test_exercises.py rejects every mistake
+    # one mistake is enough here (tests/test_exercises.py rejects every mistake), and the .py
+    # hand-in reads as its notebook (test_a_py_hand_in_is_graded_as_its_notebook)
+    for name in [n for n in expected if n.startswith("wrong_")][1:] + ["solved_py"]:
+        shutil.rmtree(folder / name)
         del expected[name]
     home = tmp_path / "home"  # the grader's own HOME: ~/sentinel of a kernel must not reach it
     home.mkdir()
@@ -180,14 +198,14 @@ def test_grading_a_generated_class(tmp_path, monkeypatch):
     with (tmp_path / "grades" / "class.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * len(expected) and set(rows[0]) == set(grading.COLUMNS)
-    passing = ("solved", "solved_py", "endless", "crash", "mallory")
+    passing = ("solved", "endless", "crash", "mallory")
     assert {(r["learner"], r["exercise"]) for r in rows if r["passed"] == "True"} == {
         (n, e) for n in passing for e in ("4.1", "4.2")
     }
     summary = (tmp_path / "grades" / "class.md").read_text()
     assert f"| solved | {full} / {full} |" in summary
     title = "the SDF and its gradient, kept in the graph"
-    assert f"| 4.1 | {title} | {POINTS['4.1']} | 5 of " in summary
+    assert f"| 4.1 | {title} | {POINTS['4.1']} | {len(passing)} of {len(expected)} |" in summary
     mine = (tmp_path / "grades" / "learners" / "wrong_1.md").read_text()
     assert mine.startswith(f"# wrong_1: 0 / {full} points") and "hint:" in mine
 
