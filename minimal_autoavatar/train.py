@@ -892,24 +892,22 @@ def _checkpoint_state(config, dataset, model, optimizer, generator, stage, itera
 
 
 def make_optimizer(
-    model: AutoAvatar, config: TrainConfig, device: str = "cpu", fuse_codes: bool = True
+    model: AutoAvatar, config: TrainConfig, fuse_codes: bool = True
 ) -> torch.optim.Adam:
     """The run's Adam over the model's weights, at the first stage's learning rate; for
-    G-embed and L-embed also over the training frames' codes (made here, `init_latents`),
-    at ``latent_lr_scale`` times the stage's rate.
+    G-embed and L-embed also over the training frames' codes (made here, on the model's
+    device: `init_latents`), at ``latent_lr_scale`` times the stage's rate.
 
     One frame's code has a gradient at a step, yet Adam updates all of them (L-embed: 840
     frames of 16 x 64 x 64, 55 M numbers): fused Adam (``fuse_codes``, where PyTorch has it:
     >= 2.4 on a CPU or CUDA) makes one pass over them, the same arithmetic to rounding, which
-    halves L-embed's auto-decoding step on a CPU (benchmarks/training_speed.py)."""
+    makes L-embed's auto-decoding steps 1.7 to 2.6 times as fast on a CPU
+    (benchmarks/training_speed.py)."""
     groups = [{"params": list(model.parameters())}]
     if isinstance(model, EmbeddingAvatar):
         model.init_latents(config.seed)
-        fused = (
-            fuse_codes
-            and torch.device(device).type in ("cpu", "cuda")
-            and torch.__version__ >= "2.4"
-        )
+        where = model.latents.device.type
+        fused = fuse_codes and where in ("cpu", "cuda") and torch.__version__ >= "2.4"
         groups.append(
             {"params": [model.latents], "lr_scale": config.model.latent_lr_scale}
             | ({"fused": True} if fused else {})
@@ -968,7 +966,7 @@ def train(
     generator = _seed_everything(config.seed)
     model = build_model(config.model, dataset.template(config.subject)).to(torch.device(device))
     frames = Frames(dataset, config.subject, model.history)
-    optimizer = make_optimizer(model, config, device)
+    optimizer = make_optimizer(model, config)
     state = None if restart else _resumable(ckpt_path, config, dataset, torch.device(device))
     stage_index, done, elapsed = 0, 0, 0.0
     if state is not None:
