@@ -41,6 +41,7 @@ from minimal_autoavatar.train import (
     build_model,
     get_config,
     make_optimizer,
+    stage_pairs,
     training_step,
 )
 
@@ -67,8 +68,7 @@ def training(
     times = {}
     for i, stage in enumerate(config.stages):
         begin_stage(model, opt, stage)
-        coding = isinstance(config.model, EmbeddingConfig) and "latent" not in stage.losses
-        pairs = frames.pairs(stage.rollout, 0 if coding else None)
+        pairs = stage_pairs(frames, model, stage)
         ts = []
         for it in range(warmup + iterations):
             motion, u = pairs[int(torch.randint(len(pairs), (1,), generator=g))]

@@ -126,6 +126,7 @@ __all__ = [
     "training_step",
     "make_optimizer",
     "begin_stage",
+    "stage_pairs",
     "train",
     "save_checkpoint",
     "load_checkpoint",
@@ -915,6 +916,13 @@ def make_optimizer(
     return torch.optim.Adam(groups, lr=config.stages[0].lr)
 
 
+def stage_pairs(frames: Frames, model: AutoAvatar, stage: StageConfig) -> list[tuple[str, int]]:
+    """The (motion, u) a stage's iterations draw from (`Frames.pairs`): auto-decoding
+    (G-embed, L-embed) trains every frame of the clips on its own code, with no history."""
+    coding = isinstance(model, EmbeddingAvatar) and "latent" not in stage.losses
+    return frames.pairs(stage.rollout, 0 if coding else None)
+
+
 def begin_stage(model: AutoAvatar, optimizer, stage: StageConfig) -> None:
     """The stage's learning rate, and its frozen parts out of the gradient (a part without
     a gradient is left as it is by Adam)."""
@@ -998,9 +1006,7 @@ def train(
     with _RunLog(out, keep) as log:
         while stage_index < len(config.stages):
             stage = config.stages[stage_index]
-            # auto-decoding (G-embed, L-embed) trains every frame of the clips on its own code
-            coding = isinstance(model, EmbeddingAvatar) and "latent" not in stage.losses
-            pairs = frames.pairs(stage.rollout, 0 if coding else None)
+            pairs = stage_pairs(frames, model, stage)
             begin_stage(model, optimizer, stage)
             bar = tqdm(
                 total=stage.iterations,
