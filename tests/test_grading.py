@@ -166,13 +166,22 @@ def test_grading_a_generated_class(tmp_path, monkeypatch):
     monkeypatch.setenv("HOME", str(home))
     before = _tree(folder)
     lines = []
-    limit = 25  # seconds a notebook may run
+    # seconds a notebook may run: an exercise's kernel takes about 7 s on an idle machine and
+    # three times that under CI's load (two test processes, two learners each, on 2 cores); the
+    # endless cell waits out the limit without using the CPU
+    limit = 60
     reports = grading.grade(
         [folder], tmp_path / "grades", timeout=limit, progress=lines.append, jobs=2
     )
 
     counts = bench.judged_as_expected(reports, expected)
-    assert counts == {name: (2, 2) for name in expected}, counts
+    unexpected = [
+        f"{r.learner} {x.exercise}: {x.message}"
+        for r in reports
+        for x in r.results
+        if x.passed != expected[r.learner]
+    ]
+    assert counts == {name: (2, 2) for name in expected}, unexpected
     assert [r.learner for r in reports] == sorted(expected) and len(lines) == len(expected)
     assert _tree(folder) == before, "the submissions' folder changed"
     assert (home / "sentinel").read_text() == "keep"
