@@ -167,7 +167,7 @@ def test_grading_a_generated_class(tmp_path, monkeypatch):
     before = _tree(folder)
     lines = []
     # seconds a notebook may run: an exercise's kernel takes about 7 s on an idle machine and
-    # three times that under CI's load (two test processes, two learners each, on 2 cores); the
+    # about 20 s in CI (two learners at once beside another test process, on 2 cores); the
     # endless cell waits out the limit without using the CPU
     limit = 60
     reports = grading.grade(
