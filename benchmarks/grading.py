@@ -191,6 +191,16 @@ def judged_as_expected(reports, expected) -> dict[str, tuple[int, int]]:
     }
 
 
+def not_as_expected(reports, expected) -> list[str]:
+    """Every exercise not judged as expected, as "learner exercise: message"."""
+    return [
+        f"{r.learner} {x.exercise}: {x.message}"
+        for r in reports
+        for x in r.results
+        if x.passed != expected[r.learner]
+    ]
+
+
 def main() -> int:
     from results import cpu_seconds  # beside this script; the kernels' time counts
 
@@ -241,6 +251,8 @@ def main() -> int:
             print(f"\n{right} of {judged} exercises judged as expected, {len(reports)} "
                   f"learners; the sentinel next to the submissions "
                   f"{'survived' if sentinel else 'WAS DELETED'}")  # fmt: skip
+            for line in not_as_expected(reports, expected):
+                print(f"not as expected: {line}")
             ok = ok and right == judged and sentinel
     n = len(expected)
     print(f"\n| jobs | wall s | CPU s | wall s per learner ({n} learners) |")

@@ -175,13 +175,7 @@ def test_grading_a_generated_class(tmp_path, monkeypatch):
     )
 
     counts = bench.judged_as_expected(reports, expected)
-    unexpected = [
-        f"{r.learner} {x.exercise}: {x.message}"
-        for r in reports
-        for x in r.results
-        if x.passed != expected[r.learner]
-    ]
-    assert counts == {name: (2, 2) for name in expected}, unexpected
+    assert counts == {name: (2, 2) for name in expected}, bench.not_as_expected(reports, expected)
     assert [r.learner for r in reports] == sorted(expected) and len(lines) == len(expected)
     assert _tree(folder) == before, "the submissions' folder changed"
     assert (home / "sentinel").read_text() == "keep"
